@@ -21,6 +21,8 @@ import numpy as np
 
 from sgprob.errors import InputError
 from sgprob.logdensity import ParameterLayout
+from sgprob.logdensity import as_theta as _as_theta
+from sgprob.logdensity import as_thetas as _as_thetas
 
 __all__ = [
     "PosePrior",
@@ -28,21 +30,22 @@ __all__ = [
     "SecondOrderDynamics",
     "FramePosterior",
     "dynamics_sigmas",
+    "frame_layout",
 ]
 
 
-def _as_theta(theta, dim: int) -> np.ndarray:
-    theta = np.asarray(theta, dtype=float)
-    if theta.shape != (dim,):
-        raise InputError(f"expected a parameter vector of shape ({dim},), got {theta.shape}")
-    return theta
+def frame_layout(pose_dim: int, latent_dim: int = 0) -> ParameterLayout:
+    """The layout of a frame's θ: ``[('G', 6), ('y', pose_dim), ('x', latent_dim)]``."""
+    return ParameterLayout([("G", 6), ("y", int(pose_dim)), ("x", int(latent_dim))])
 
 
-def _as_thetas(thetas, dim: int) -> np.ndarray:
-    thetas = np.asarray(thetas, dtype=float)
-    if thetas.ndim != 2 or thetas.shape[1] != dim:
-        raise InputError(f"expected parameter vectors of shape (B, {dim}), got {thetas.shape}")
-    return thetas
+def _blocks(params: ParameterLayout) -> tuple[slice, slice, slice]:
+    """The G, y and x slices of θ (x is empty when the layout has no latent block)."""
+    if not isinstance(params, ParameterLayout) or params.names[:2] != ("G", "y") or \
+            params.sizes[0] != 6 or not set(params.names) <= {"G", "y", "x"}:
+        raise InputError(f"expected a layout [('G', 6), ('y', D), ('x', q)], got {params!r}")
+    empty = slice(params.size, params.size)
+    return params.slices["G"], params.slices["y"], params.slices.get("x", empty)
 
 
 def _channel_map(pose_layout, n_root: int, n_pose: int) -> tuple[np.ndarray, np.ndarray]:
@@ -62,6 +65,143 @@ def _channel_map(pose_layout, n_root: int, n_pose: int) -> tuple[np.ndarray, np.
     return base, index
 
 
+def _skew(axis: int) -> np.ndarray:
+    k = np.zeros((3, 3))
+    e = np.eye(3)[axis]
+    k[[2, 0, 1], [1, 2, 0]] = e
+    k[[1, 2, 0], [2, 0, 1]] = -e
+    return k
+
+
+class _KeypointKinematics:
+    """Forward kinematics and position Jacobian of a few keypoint joints, vectorised over joints.
+
+    ``Skeleton.forward``/``jacobian`` compute all J joints and all C channels with Python loops over
+    joints and channels; the image term needs only the K keypoints, their ancestors and the channels
+    θ drives, and is evaluated thousands of times per sequence. This evaluates the same kinematics
+    (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``p_j = p_parent + (R_j | R_parent) · offset_j``, rotation
+    axes outermost first) with one batched matrix product per tree *level*, and the Jacobian as
+    ``axis_c × (p_k − pivot_c)`` for all (keypoint, channel) pairs at once. A test checks it against
+    the skeleton's own kinematics.
+
+    ``keypoints (K,)`` joint indices; ``channels (n,)`` channel indices to differentiate.
+    """
+
+    def __init__(self, skeleton, keypoints: np.ndarray, channels: np.ndarray):
+        parents = np.asarray(skeleton.parents)
+        keep = set()
+        for k in keypoints:
+            j = int(k)
+            while j >= 0 and j not in keep:
+                keep.add(j)
+                j = int(parents[j])
+        joints = np.array(sorted(keep))                       # topological: parents first
+        local = {int(j): i for i, j in enumerate(joints)}
+        n_j = len(joints)
+        self.parent = np.array([local.get(int(parents[j]), -1) for j in joints])
+        depth = np.zeros(n_j, dtype=int)
+        for i in range(1, n_j):
+            depth[i] = depth[self.parent[i]] + 1 if self.parent[i] >= 0 else 0
+        self.levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)] if n_j > 1 else []
+        self.offsets = np.asarray(skeleton.offsets)[joints]
+        self.own = np.asarray(skeleton.offset_in_own_frame)[joints].astype(bool)
+        self.pre = np.asarray(skeleton.pre_rotation)[joints]
+        self.n_channels = len(skeleton.channels)
+
+        # Rotation slots: joint i's rotations in composition order, padded with a zero angle.
+        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
+        n_slots = max(1, max(len(skeleton.rotation_order[j]) for j in joints))
+        self.slot_channel = np.full((n_j, n_slots), self.n_channels)   # index n_channels = constant 0
+        self.slot_axis = np.zeros((n_j, n_slots), dtype=int)
+        for i, j in enumerate(joints):
+            for s, a in enumerate(skeleton.rotation_order[j]):
+                self.slot_channel[i, s] = kinds[(int(j), "r" + a)]
+                self.slot_axis[i, s] = "xyz".index(a)
+        self.skew = np.array([_skew(a) for a in range(3)])[self.slot_axis]          # (n_j, S, 3, 3)
+        self.skew2 = self.skew @ self.skew
+        trans = [(local[c.joint], ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
+                 if c.kind[0] == "t" and c.joint in local]
+        self.trans = np.array(trans, dtype=int).reshape(-1, 3)
+
+        # Which keypoint each differentiated channel moves: k must be in the subtree of its joint.
+        self.key_local = np.array([local[int(k)] for k in keypoints])
+        ancestors = np.zeros((len(keypoints), n_j), dtype=bool)
+        for row, i in enumerate(self.key_local):
+            while i >= 0:
+                ancestors[row, i] = True
+                i = self.parent[i]
+        slot_of = {int(self.slot_channel[i, s]): (i, s) for i in range(n_j) for s in range(n_slots)
+                   if self.slot_channel[i, s] < self.n_channels}
+        trans_of = {int(ci): (i, a) for i, ci, a in self.trans}
+        chan = np.asarray(channels)
+        self.rot_cols = np.array([c for c, ci in enumerate(chan) if int(ci) in slot_of], dtype=int)
+        self.rot_joint = np.array([slot_of[int(chan[c])][0] for c in self.rot_cols], dtype=int)
+        self.rot_slot = np.array([slot_of[int(chan[c])][1] for c in self.rot_cols], dtype=int)
+        self.rot_mask = ancestors[:, self.rot_joint]                                   # (K, n_rot)
+        self.trans_cols = np.array([c for c, ci in enumerate(chan) if int(ci) in trans_of], dtype=int)
+        self.trans_joint = np.array([trans_of[int(chan[c])][0] for c in self.trans_cols], dtype=int)
+        self.trans_axis = np.array([trans_of[int(chan[c])][1] for c in self.trans_cols], dtype=int)
+        self.trans_mask = ancestors[:, self.trans_joint]
+        self.n_out = len(chan)
+
+    def _run(self, ch: np.ndarray, want_jacobian: bool):
+        """ch (B, C) -> keypoint positions (B, K, 3) [and d/d channels (B, K, 3, n)]."""
+        B, n_j = ch.shape[0], len(self.parent)
+        padded = np.concatenate([ch, np.zeros((B, 1))], axis=1)
+        angle = padded[:, self.slot_channel]                                           # (B, n_j, S)
+        s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+        elem = np.eye(3) + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
+        # Partial products C R_1 … R_s: column a_{s+1} of the s-th is the local axis of slot s+1.
+        partial = np.broadcast_to(self.pre, (B, n_j, 3, 3))
+        local_axes = np.empty((B, n_j, elem.shape[2], 3))
+        for slot in range(elem.shape[2]):
+            local_axes[:, :, slot] = np.take_along_axis(
+                partial, self.slot_axis[None, :, slot, None, None], axis=3)[..., 0]
+            partial = partial @ elem[:, :, slot]
+        local_rot = partial @ np.swapaxes(self.pre, -1, -2)
+        vec = np.broadcast_to(self.offsets, (B, n_j, 3)).copy()
+        if len(self.trans):
+            vec[:, self.trans[:, 0], self.trans[:, 2]] += ch[:, self.trans[:, 1]]
+        rot = np.empty((B, n_j, 3, 3))
+        pos = np.empty((B, n_j, 3))
+        rot[:, 0] = local_rot[:, 0]
+        pos[:, 0] = vec[:, 0]
+        for level in self.levels:
+            par = self.parent[level]
+            rot[:, level] = rot[:, par] @ local_rot[:, level]
+            frame = np.where(self.own[level, None, None], rot[:, level], rot[:, par])
+            pos[:, level] = pos[:, par] + np.einsum("bjac,bjc->bja", frame, vec[:, level])
+        key_pos = pos[:, self.key_local]
+        if not want_jacobian:
+            return key_pos, None
+        parent_rot = np.concatenate([np.broadcast_to(np.eye(3), (B, 1, 3, 3)), rot[:, self.parent[1:]]], axis=1)
+        jac = np.zeros((B, len(self.key_local), 3, self.n_out))
+        if len(self.rot_cols):
+            j = self.rot_joint
+            axis = np.einsum("bjac,bjc->bja", parent_rot[:, j], local_axes[:, j, self.rot_slot])   # (B, n, 3)
+            par = np.where(self.parent[j] >= 0, self.parent[j], j)
+            pivot = np.where((self.own[j] & (self.parent[j] >= 0))[None, :, None], pos[:, par], pos[:, j])
+            arm = key_pos[:, :, None, :] - pivot[:, None]                                           # (B,K,n,3)
+            a = np.broadcast_to(axis[:, None], arm.shape)
+            cross = np.stack([a[..., 1] * arm[..., 2] - a[..., 2] * arm[..., 1],
+                              a[..., 2] * arm[..., 0] - a[..., 0] * arm[..., 2],
+                              a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]], axis=-1)
+            jac[..., self.rot_cols] = np.swapaxes(cross * self.rot_mask[None, :, :, None], -1, -2)
+        if len(self.trans_cols):
+            j = self.trans_joint
+            frame = np.where((self.own[j] | (self.parent[j] < 0))[None, :, None, None], rot[:, j], parent_rot[:, j])
+            frame = np.where((self.parent[j] < 0)[None, :, None, None], np.eye(3), frame)
+            col = np.take_along_axis(frame, self.trans_axis[None, :, None, None], axis=3)[..., 0]  # (B, n, 3)
+            jac[..., self.trans_cols] = np.swapaxes(col[:, None] * self.trans_mask[None, :, :, None], -1, -2)
+        return key_pos, jac
+
+    def positions(self, ch: np.ndarray) -> np.ndarray:
+        return self._run(ch, False)[0]
+
+    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._run(ch, True)
+
+
 class PosePrior:
     """``log p(x, y | M) = −L(x, y)`` for an SGPLVM or PPCA prior (paper eqs. 5 and 10).
 
@@ -75,28 +215,30 @@ class PosePrior:
     """
 
     def __init__(self, prior, params: ParameterLayout):
+        _, self._y, self._x = _blocks(params)
+        if params.slices["y"].stop - params.slices["y"].start != prior.pose_dim or \
+                self._x.stop - self._x.start != prior.latent_dim:
+            raise InputError(f"layout {params!r} does not match the prior "
+                             f"(D={prior.pose_dim}, q={prior.latent_dim})")
         self.prior = prior
         self.params = params
-        self.dim = params.dim
+        self.dim = params.size
 
     def logp(self, theta) -> float:
         theta = _as_theta(theta, self.dim)
-        p = self.params
-        return -float(self.prior.pose_nll(theta[p.x], theta[p.y]))
+        return -float(self.prior.pose_nll(theta[self._x], theta[self._y]))
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
         theta = _as_theta(theta, self.dim)
-        p = self.params
-        value, d_x, d_y = self.prior.pose_nll_grad(theta[p.x], theta[p.y])
+        value, d_x, d_y = self.prior.pose_nll_grad(theta[self._x], theta[self._y])
         grad = np.zeros(self.dim)
-        grad[p.y] = -np.asarray(d_y)
-        grad[p.x] = -np.asarray(d_x)
+        grad[self._y] = -np.asarray(d_y)
+        grad[self._x] = -np.asarray(d_x)
         return -float(value), grad
 
     def logp_batch(self, thetas) -> np.ndarray:
         thetas = _as_thetas(thetas, self.dim)
-        p = self.params
-        return -np.asarray(self.prior.pose_nll(thetas[:, p.x], thetas[:, p.y]), dtype=float)
+        return -np.asarray(self.prior.pose_nll(thetas[:, self._x], thetas[:, self._y]), dtype=float)
 
 
 class ReprojectionLikelihood:
@@ -129,10 +271,12 @@ class ReprojectionLikelihood:
     def __init__(self, skeleton, layout, camera, keypoint_indices, uv, confidence, sigma: float = 3.0,
                  robust: float | None = None, params: ParameterLayout | None = None):
         n_pose = len(layout.pose_names)
-        self.params = params if params is not None else ParameterLayout(n_pose, 0)
-        if self.params.pose_dim != n_pose:
-            raise InputError(f"parameter layout has {self.params.pose_dim} pose entries, the pose layout {n_pose}")
-        self.dim = self.params.dim
+        self.params = params if params is not None else frame_layout(n_pose, 0)
+        sl_G, sl_y, _ = _blocks(self.params)
+        if sl_y.stop - sl_y.start != n_pose:
+            raise InputError(f"parameter layout has {sl_y.stop - sl_y.start} pose entries, "
+                             f"the pose layout {n_pose}")
+        self.dim = self.params.size
         self.skeleton = skeleton
         self.layout = layout
         self.camera = camera
@@ -161,9 +305,9 @@ class ReprojectionLikelihood:
         self.confidence = conf[keep]
         self.n_visible = int(keep.sum())
 
-        self._base, self._chan = _channel_map(layout, self.params.root_dim, n_pose)
-        # The (G, y) block of θ, contiguous by construction of ParameterLayout.
-        self._gy = np.r_[np.arange(self.dim)[self.params.G], np.arange(self.dim)[self.params.y]]
+        self._base, self._chan = _channel_map(layout, 6, n_pose)
+        self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
+        self._kin = _KeypointKinematics(skeleton, self.joint_index, self._chan)
 
     def channels(self, thetas) -> np.ndarray:
         """``(…, C)`` skeleton channels of parameter vectors ``(…, dim)``."""
@@ -188,33 +332,33 @@ class ReprojectionLikelihood:
         thetas = _as_thetas(thetas, self.dim)
         if self.n_visible == 0:
             return np.zeros(len(thetas))
-        positions = self.skeleton.forward(self.channels(thetas))[:, self.joint_index]
-        residual = self.uv - self.camera.project(positions)
+        residual = self.uv - self.camera.project(self._kin.positions(self.channels(thetas)))
         value, _ = self._weights(np.sum(residual ** 2, axis=-1))
         return value.sum(axis=-1)
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
-        theta = _as_theta(theta, self.dim)
-        grad = np.zeros(self.dim)
+        value, grad = self.logp_and_grad_batch(_as_theta(theta, self.dim)[None])
+        return float(value[0]), grad[0]
+
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """Values ``(B,)`` and gradients ``(B, dim)`` of many parameter vectors in one kinematics call."""
+        thetas = _as_thetas(thetas, self.dim)
+        grad = np.zeros(thetas.shape)
         if self.n_visible == 0:
-            return 0.0, grad
-        positions, dpos = self.skeleton.jacobian(self.channels(theta))
-        # Only the keypoint joints and the channels that G and y drive enter the chain rule.
-        dpos = dpos[self.joint_index][:, :, self._chan]                  # (K, 3, 6+D)
-        projected, dproj = self.camera.project_jacobian(positions[self.joint_index])  # (K,2), (K,2,3)
+            return np.zeros(len(thetas)), grad
+        positions, dpos = self._kin.jacobian(self.channels(thetas))         # (B,K,3), (B,K,3,6+D)
+        projected, dproj = self.camera.project_jacobian(positions)          # (B,K,2), (B,K,2,3)
         residual = self.uv - projected
         value, w = self._weights(np.sum(residual ** 2, axis=-1))
         # d logp / d projected = 2 w r (w = −d logp / d|r|², r = u − P).
-        d_proj = 2 * w[:, None] * residual                                 # (K, 2)
-        d_pos = np.einsum("ka,kab->kb", d_proj, dproj)                     # (K, 3)
-        grad[self._gy] = np.einsum("kb,kbc->c", d_pos, dpos)
-        return float(value.sum()), grad
+        d_pos = np.einsum("bka,bkac->bkc", 2 * w[..., None] * residual, dproj)  # (B, K, 3)
+        grad[:, self._gy] = np.einsum("bkc,bkcn->bn", d_pos, dpos)
+        return value.sum(axis=-1), grad
 
     def residuals(self, theta) -> np.ndarray:
         """``(K_visible, 2)`` pixel residuals ``u − P(p)`` at θ (for diagnostics)."""
         theta = _as_theta(theta, self.dim)
-        positions = self.skeleton.forward(self.channels(theta))[self.joint_index]
-        return self.uv - self.camera.project(positions)
+        return self.uv - self.camera.project(self._kin.positions(self.channels(theta[None]))[0])
 
 
 def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01), floor_y: float = 0.01):
@@ -257,14 +401,17 @@ class SecondOrderDynamics:
     """
 
     def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout):
+        sl_G, sl_y, _ = _blocks(params)
         self.params = params
-        self.dim = params.dim
+        self.dim = params.size
         prev1 = _as_theta(prev1, self.dim)
         prev2 = _as_theta(prev2, self.dim)
-        p = params
-        self._gy = np.r_[np.arange(self.dim)[p.G], np.arange(self.dim)[p.y]]
-        sg = np.broadcast_to(np.asarray(sigma_G, dtype=float), (p.root_dim,))
-        sy = np.broadcast_to(np.asarray(sigma_y, dtype=float), (p.pose_dim,))
+        self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
+        try:
+            sg = np.broadcast_to(np.asarray(sigma_G, dtype=float), (6,))
+            sy = np.broadcast_to(np.asarray(sigma_y, dtype=float), (sl_y.stop - sl_y.start,))
+        except ValueError:
+            raise InputError("sigma_G must be a scalar or (6,), sigma_y a scalar or (D,)") from None
         sigma = np.r_[sg, sy]
         if not np.all(np.isfinite(sigma) & (sigma > 0)):
             raise InputError("dynamics standard deviations must be positive and finite")

@@ -176,11 +176,14 @@ class GaussianLogDensity:
         self.dim = n
         self.mean = mean
         self.cov = cov
+        self._chol_inv = linalg.solve_triangular(self.chol, np.eye(n), lower=True)
+        self._precision = self._chol_inv.T @ self._chol_inv
         self._log_norm = -0.5 * n * _LOG_2PI - float(np.sum(np.log(np.diag(self.chol))))
 
     def _whiten(self, d: np.ndarray) -> np.ndarray:
-        # Solves L z = dᵀ column-wise, so that the quadratic form is |z|².
-        return linalg.solve_triangular(self.chol, d.T, lower=True).T
+        # z = L⁻¹ d row-wise, so that the quadratic form is |z|². A precomputed L⁻¹ and a matmul: scipy's
+        # solve_triangular costs ~1 ms per call in overhead, which dominated whole MCMC runs.
+        return d @ self._chol_inv.T
 
     def logp_batch(self, thetas) -> np.ndarray:
         x = as_thetas(thetas, self.dim)
@@ -195,7 +198,7 @@ class GaussianLogDensity:
         x = as_theta(theta, self.dim)
         d = x - self.mean
         z = self._whiten(d[None])[0]
-        grad = -linalg.cho_solve((self.chol, True), d)
+        grad = -self._precision @ d
         return float(self._log_norm - 0.5 * z @ z), grad
 
     def sample(self, n: int, rng=None) -> np.ndarray:

@@ -6,6 +6,7 @@ an ``ax`` the caller gives or create a figure; with ``out=`` they save it (PNG, 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -33,7 +34,8 @@ def _unwrap_prior(prior: Any) -> Any:
     inner = getattr(prior, "prior", None)
     if inner is not None and hasattr(inner, "predict"):
         return inner
-    raise InputError(f"expected a pose prior with predict(x) (SGPLVM, PPCA or a PriorBundle), got {type(prior).__name__}")
+    raise InputError("expected a pose prior with predict(x) (SGPLVM, PPCA or a PriorBundle), "
+                     f"got {type(prior).__name__}")
 
 
 def _training_latents(prior: Any) -> np.ndarray:
@@ -72,10 +74,10 @@ def result_arrays(result: Any) -> dict[str, np.ndarray]:
         result = load_result(Path(result))
     if isinstance(result, Mapping) or hasattr(result, "files"):  # dict or numpy NpzFile
         return {k: np.asarray(result[k]) for k in (result.files if hasattr(result, "files") else result.keys())}
-    for method in ("to_arrays", "as_dict", "to_dict"):
-        fn = getattr(result, method, None)
-        if callable(fn):
-            return {k: np.asarray(v) for k, v in fn().items() if v is not None}
+    if dataclasses.is_dataclass(result) and hasattr(result, "joints3d"):  # TrackingResult
+        arrays = {f.name: getattr(result, f.name) for f in dataclasses.fields(result) if f.name != "extras"}
+        arrays.update(getattr(result, "extras", None) or {})
+        return {k: np.asarray(v) for k, v in arrays.items() if v is not None}
     raise InputError(f"expected a tracking result (path, TrackingResult or mapping), got {type(result).__name__}")
 
 
@@ -131,7 +133,8 @@ def latent_map(prior: Any, grid: int = 200, margin: float = 0.15) -> LatentMap:
     return LatentMap(xs, ys, values, D, q)
 
 
-def plot_latent(prior: Any, ax: Any = None, grid: int = 200, out: str | os.PathLike | None = None, *, margin: float = 0.15, title: str | None = None):
+def plot_latent(prior: Any, ax: Any = None, grid: int = 200, out: str | os.PathLike | None = None, *,
+                margin: float = 0.15, title: str | None = None):
     """Draw the latent space of a pose prior as in Fig. 2 of Urtasun et al. (2005).
 
     Greyscale image (white = high) of ``-D/2 ln sigma^2(x) - |x|^2/2`` (``sigma^2`` the prior's

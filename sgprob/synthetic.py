@@ -85,28 +85,24 @@ def swing_channels(n_frames: int = N_FRAMES) -> np.ndarray:
     t = np.arange(n_frames, dtype=float)
     # Shoulder turn (degrees about the vertical, negative towards the golfer's right) and arm elevation through the swing.
     turn = _phase(t, [(0, 0), (80, 0), (220, -95), (283, 0), (400, 105)])
-    lift = _phase(t, [(0, 0), (80, 0), (220, 105), (283, 5), (400, 115)])
+    lift = _phase(t, [(0, 0), (80, 0), (220, 80), (283, 5), (400, 90)])
     waggle = 3.0 * np.sin(2 * np.pi * t / 40.0) * (t < 70)
-    knee = 28.0 + _phase(t, [(0, 0), (220, 6), (283, -8), (400, -18)])
+    knee = 28.0 + _phase(t, [(0, 0), (220, 3), (283, -3), (400, -6)])
 
     angles = {name: np.zeros((n_frames, 3)) for name, _, _ in _JOINTS}  # columns Z, X, Y
 
     def set_angle(name: str, axis: str, values) -> None:
         angles[name][:, "ZXY".index(axis)] = values
 
-    set_angle("Hips", "Y", 0.45 * turn)
     set_angle("Spine", "X", 28.0)
-    set_angle("Spine", "Y", 0.3 * turn)
-    set_angle("Spine1", "Y", 0.25 * turn)
+    set_angle("Spine", "Y", 0.6 * turn)
+    set_angle("Spine1", "Y", 0.4 * turn)
     set_angle("Neck", "Y", -0.85 * turn)
     set_angle("Neck", "X", -10.0)
     set_angle("Head", "X", 15.0)
     for side in ("Left", "Right"):
-        # The feet stay planted: the thighs undo the turn of the pelvis before flexing.
-        thigh = Rotation.from_euler("y", np.radians(-0.45 * turn)[:, None]) * Rotation.from_euler(
-            "x", np.radians(-0.7 * knee)[:, None]
-        )
-        angles[f"{side}UpLeg"][:] = thigh.as_euler(_ORDER, degrees=True)
+        # The pelvis does not turn (the spine does), so the flexed legs keep the feet planted.
+        set_angle(f"{side}UpLeg", "X", -0.7 * knee)
         set_angle(f"{side}Leg", "X", knee)
         set_angle(f"{side}Foot", "X", -0.3 * knee)
 
@@ -115,13 +111,13 @@ def swing_channels(n_frames: int = N_FRAMES) -> np.ndarray:
     for side, sign in (("Left", 1.0), ("Right", -1.0)):
         address = np.array([-0.22 * sign, -0.84, 0.5])
         elevation = Rotation.from_euler("x", -np.radians(lift + waggle)[:, None])
-        around = Rotation.from_euler("y", np.radians(0.35 * turn)[:, None])
+        around = Rotation.from_euler("y", np.radians(0.4 * turn)[:, None])
         direction = (around * elevation).apply(address)
         angles[f"{side}Arm"][:] = _arm_angles(np.array([sign, 0.0, 0.0]), direction)
         set_angle(f"{side}ForeArm", "Y", -8.0 * sign)
 
     hip_height = _JOINTS[0][2][1] - 0.08 * (knee - 28.0) - 6.0
-    root = np.column_stack([0.6 * np.sin(np.radians(turn)), hip_height, np.zeros(n_frames)])
+    root = np.column_stack([np.zeros(n_frames), hip_height, np.zeros(n_frames)])
     return np.hstack([root] + [angles[name] for name, _, _ in _JOINTS])
 
 

@@ -8,6 +8,8 @@ convention (``Rotation.from_euler("ZXY", ...)``).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -19,24 +21,6 @@ def axis_index(letter: str) -> int:
     return AXES.index(letter.lower())
 
 
-def rotate_columns(A: np.ndarray, axis: int, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Return ``A · R_axis(θ)`` given ``c = cos θ`` and ``s = sin θ``.
-
-    ``A`` is ``(T, 3, 3)``, ``c`` and ``s`` are ``(T,)``. Right-multiplying by an elementary
-    rotation only mixes two columns, which is several times cheaper than building ``R`` and
-    calling ``matmul`` on stacks of 3x3 matrices.
-    """
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    out = A.copy()
-    ai = A[:, :, i]
-    aj = A[:, :, j]
-    c = c[:, None]
-    s = s[:, None]
-    out[:, :, i] = c * ai + s * aj
-    out[:, :, j] = c * aj - s * ai
-    return out
-
-
 def euler_matrix(order: str, angles) -> np.ndarray:
     """Product of elementary rotations, outermost first: ``R_{order[0]}(angles[0]) · ...``.
 
@@ -46,7 +30,7 @@ def euler_matrix(order: str, angles) -> np.ndarray:
     angles = np.asarray(angles, dtype=float)
     if not order:
         return np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
-    flat = angles.reshape(-1, len(order))
+    flat = np.array(angles.reshape(-1, len(order)))  # scipy rejects read-only buffers
     R = Rotation.from_euler(order.upper(), flat).as_matrix()
     return R.reshape(angles.shape[:-1] + (3, 3))
 
@@ -58,9 +42,7 @@ def euler_angles(order: str, R: np.ndarray) -> np.ndarray:
     [-π/2, π/2] for Tait-Bryan orders); at gimbal lock scipy picks one valid solution.
     """
     R = np.asarray(R, dtype=float)
-    flat = R.reshape(-1, 3, 3)
-    import warnings
-
+    flat = np.array(R.reshape(-1, 3, 3))
     with warnings.catch_warnings():
         # At gimbal lock scipy warns and still returns a valid decomposition.
         warnings.simplefilter("ignore", UserWarning)

@@ -1,0 +1,58 @@
+"""Benchmark forward kinematics and its Jacobian on a 1000-frame, 31-bone CMU motion.
+
+Usage: ``SGPROB_DATA_DIR=/path/to/cmu python benchmarks/bench_fk.py [--repeats N]``
+
+The motion is 35.asf with the frames of 35_01.amc tiled to 1000 frames. Prints the median (and
+minimum) wall time over repeats with timeit, and machine information. Target: forward <= 20 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import timeit
+
+import numpy as np
+
+from sgprob.data import find_trial
+from sgprob.mocap import read_amc, read_asf
+
+
+def bench(fn, repeats: int, number: int) -> tuple[float, float]:
+    """(median, min) seconds per call."""
+    times = np.array(timeit.repeat(fn, repeat=repeats, number=number)) / number
+    return float(np.median(times)), float(times.min())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--frames", type=int, default=1000)
+    args = ap.parse_args()
+
+    sk = read_asf(find_trial("35"))
+    walk = read_amc(find_trial("35_01"), sk)
+    reps = -(-args.frames // walk.n_frames)
+    channels = np.tile(walk.channels, (reps, 1))[: args.frames]
+
+    print(f"platform: {platform.platform()}; python {platform.python_version()}; numpy {np.__version__}")
+    print(f"cpus: {os.cpu_count()}; load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"motion: {channels.shape[0]} frames, {sk.n_joints} joints ({sk.n_joints - 1} bones), {sk.n_channels} channels")
+    cases = [
+        (f"forward ({args.frames} frames)", lambda: sk.forward(channels), 1),
+        (f"forward + rotations ({args.frames} frames)", lambda: sk.forward(channels, rotations=True), 1),
+        (f"jacobian ({args.frames} frames)", lambda: sk.jacobian(channels), 1),
+        ("forward (1 frame)", lambda: sk.forward(channels[0]), 50),
+        ("jacobian (1 frame)", lambda: sk.jacobian(channels[0]), 50),
+    ]
+    for label, fn, number in cases:
+        fn()  # warm-up
+        med, best = bench(fn, args.repeats, number)
+        print(f"{label:34s} median {med * 1e3:8.3f} ms   min {best * 1e3:8.3f} ms")
+    med, _ = bench(lambda: sk.forward(channels), args.repeats, 1)
+    print(f"forward target <= 20 ms: {'met' if med <= 0.020 else 'NOT met'} ({med * 1e3:.2f} ms)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,307 @@
+"""The ``sgprob`` command line (contract: ``shared/spec/formats.md``, section *Command line*).
+
+Each verb is a small function that parses nothing itself: ``argparse`` turns the command line into
+arguments, the verb calls the library and prints a one-line summary. Every error about the user's
+input is an :class:`~sgprob.errors.SgprobError`; :func:`main` prints it on one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sgprob.errors import InputError, SgprobError
+
+EXIT_INPUT_ERROR = 2
+
+
+def _frame_range(text: str | None) -> tuple[int, int | None]:
+    """``"80:400"`` -> (80, 400); ``"80:"`` -> (80, None)."""
+    if text is None:
+        return 0, None
+    start, sep, stop = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return int(start or 0), (int(stop) if stop else None)
+    except ValueError:
+        raise InputError(f"--frames must look like START:STOP, got {text!r}") from None
+
+
+def _add_motion_arguments(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_argument_group("motion (one of)")
+    source.add_argument("--bvh", type=Path, help="BVH file")
+    source.add_argument("--asf", type=Path, help="ASF skeleton (with --amc)")
+    source.add_argument("--amc", type=Path, help="AMC motion (with --asf)")
+    source.add_argument("--trial", help="CMU trial id found via SGPROB_DATA_DIR/cache/download, e.g. 35_01 or golf")
+    parser.add_argument("--frames", help="START:STOP frame range in the file's own frame indices")
+
+
+def _load_motion(args: argparse.Namespace):
+    from sgprob.mocap import load_motion
+
+    given = [name for name in ("bvh", "asf", "trial") if getattr(args, name) is not None]
+    if len(given) != 1:
+        raise InputError("give exactly one motion source: --bvh FILE, --asf FILE --amc FILE, or --trial ID")
+    if args.trial is not None:
+        from sgprob.data import load_trial
+
+        return load_trial(args.trial)
+    if args.asf is not None and args.amc is None:
+        raise InputError("--asf needs --amc")
+    return load_motion(asf=args.asf, amc=args.amc, bvh=args.bvh)
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return not getattr(args, "quiet", False) and sys.stderr.isatty()
+
+
+def cmd_train(args: argparse.Namespace) -> str:
+    from sgprob.training import train_prior
+
+    motion = _load_motion(args)
+    start, stop = _frame_range(args.frames)
+    bundle = train_prior(
+        motion,
+        start=start,
+        stop=stop,
+        n_poses=args.poses,
+        kind=args.kind,
+        latent_dim=args.latent_dim,
+        active_set=args.active_set,
+        rng=args.seed,
+    )
+    bundle.save(args.out)
+    prior = bundle.prior
+    return f"trained {prior.kind} (q={prior.latent_dim}) on {len(bundle.training_poses)} poses -> {args.out}"
+
+
+def cmd_simulate(args: argparse.Namespace) -> str:
+    from sgprob.observations import simulate, write_observations
+
+    motion = _load_motion(args)
+    start, stop = _frame_range(args.frames)
+    if args.scale != 1.0:
+        motion = motion.with_skeleton(motion.skeleton.scaled(args.scale))
+    keypoints = [name.strip() for name in args.keypoints.split(",") if name.strip()]
+    observations, truth = simulate(
+        motion,
+        keypoints,
+        camera=args.camera,
+        azimuth_deg=args.azimuth,
+        noise=args.noise,
+        dropout=args.dropout,
+        start=start,
+        stop=stop,
+        step=args.step,
+        rng=args.seed,
+    )
+    write_observations(observations, args.out)
+    summary = f"simulated {len(observations.uv)} frames x {len(keypoints)} keypoints -> {args.out}"
+    if args.truth is not None:
+        truth.save(args.truth)
+        summary += f", truth -> {args.truth}"
+    return summary
+
+
+def cmd_track(args: argparse.Namespace) -> str:
+    from sgprob.models import load_model
+    from sgprob.observations import read_observations
+    from sgprob.tracking import track
+
+    bundle = load_model(args.model)
+    observations = read_observations(args.observations, skeleton=bundle.skeleton)
+    result = track(
+        bundle,
+        observations,
+        backend=args.backend,
+        use_prior=not args.no_prior,
+        particles=args.particles,
+        rng=args.seed,
+        progress=_progress(args),
+        n_jobs=args.jobs,
+    )
+    result.save(args.out)
+    per_frame = float(np.mean(result.runtime_s)) if len(result.runtime_s) else 0.0
+    return (
+        f"tracked {len(result.joints3d)} frames with {args.backend} "
+        f"({result.prior} prior, {per_frame * 1e3:.1f} ms/frame) -> {args.out}"
+    )
+
+
+def cmd_evaluate(args: argparse.Namespace) -> str:
+    from sgprob.results import evaluate, load_result
+
+    metrics = evaluate(load_result(args.truth), load_result(args.result))
+    text = json.dumps(metrics, indent=2)
+    if args.out is not None:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    summary = f"MPJPE {metrics['mpjpe_mm']:.1f} mm (root-relative {metrics['root_relative_mpjpe_mm']:.1f} mm)"
+    if "coverage_90" in metrics:
+        summary += f", 90% coverage {metrics['coverage_90']:.2f}"
+    return summary
+
+
+def cmd_plot_latent(args: argparse.Namespace) -> str:
+    from sgprob.models import load_model
+    from sgprob.plots import plot_latent
+
+    bundle = load_model(args.model)
+    plot_latent(bundle.prior, out=args.out)
+    return f"latent plot of {bundle.prior.kind} -> {args.out}"
+
+
+def cmd_render(args: argparse.Namespace) -> str:
+    from sgprob.models import load_model
+    from sgprob.observations import read_observations
+    from sgprob.render import render_video
+    from sgprob.results import load_result
+
+    bundle = load_model(args.model)
+    result = load_result(args.result)
+    observations = read_observations(args.observations, skeleton=bundle.skeleton) if args.observations else None
+    if observations is None and args.camera_from is None:
+        raise InputError("render needs --observations (for the camera) or --camera-from OBS.json")
+    camera_source = observations or read_observations(args.camera_from, skeleton=bundle.skeleton)
+    render_video(
+        bundle.skeleton,
+        camera_source.camera,
+        result,
+        observations=observations,
+        out=args.out,
+        style=args.style,
+    )
+    return f"rendered {len(result.joints3d)} frames ({args.style}) -> {args.out}"
+
+
+def cmd_diagnose(args: argparse.Namespace) -> str:
+    from sgprob.diagnostics import diagnose
+
+    summary = diagnose(args.result, args.out, truth=args.truth)
+    return f"diagnostics for {args.result} -> {args.out} ({len(summary.get('files', []))} files)"
+
+
+def cmd_import(args: argparse.Namespace) -> str:
+    from sgprob import importers
+    from sgprob.observations import read_observations, write_observations
+
+    template = read_observations(args.camera_from)
+    observations = importers.import_keypoints(
+        args.input,
+        kind=args.format,
+        skeleton=args.skeleton,
+        camera=template.camera,
+        fps=args.fps or template.fps,
+        image_size=template.image_size,
+    )
+    write_observations(observations, args.out)
+    return f"imported {len(observations.uv)} frames of {args.format} keypoints -> {args.out}"
+
+
+def cmd_demo(args: argparse.Namespace) -> str:
+    from sgprob.demo import run_demo
+
+    report = run_demo(out=args.out, quick=args.quick, progress=_progress(args), rng=args.seed)
+    return f"demo report ({report.source}) -> {report.index}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sgprob", description=__doc__.splitlines()[0])
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    def verb(name: str, handler, help_text: str) -> argparse.ArgumentParser:
+        sub = verbs.add_parser(name, help=help_text, description=help_text)
+        sub.set_defaults(handler=handler)
+        sub.add_argument("--quiet", action="store_true", help="no progress bars")
+        return sub
+
+    train = verb("train", cmd_train, "learn a pose prior from one motion-capture exemplar")
+    _add_motion_arguments(train)
+    train.add_argument("--poses", type=int, default=None, help="subsample evenly to N poses")
+    train.add_argument("--kind", choices=["sgplvm", "pca"], default="sgplvm")
+    train.add_argument("--latent-dim", type=int, default=2)
+    train.add_argument("--active-set", type=int, default=None, help="number of active points M")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", type=Path, required=True)
+
+    sim = verb("simulate", cmd_simulate, "make an observation file (and ground truth) from motion capture")
+    _add_motion_arguments(sim)
+    sim.add_argument("--step", type=int, default=4, help="keep every K-th frame (4: 120 -> 30 fps)")
+    sim.add_argument("--keypoints", required=True, help="comma-separated joint names")
+    sim.add_argument("--noise", type=float, default=3.0, help="Gaussian pixel noise sigma")
+    sim.add_argument("--dropout", type=float, default=0.0, help="probability that a keypoint is missing")
+    sim.add_argument("--camera", choices=["face", "side"], default="face")
+    sim.add_argument("--azimuth", type=float, default=0.0, help="extra camera azimuth about the vertical (deg)")
+    sim.add_argument("--scale", type=float, default=1.0, help="scale every bone length (a different subject)")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--out", type=Path, required=True)
+    sim.add_argument("--truth", type=Path, default=None)
+
+    trk = verb("track", cmd_track, "track every frame of an observation file")
+    trk.add_argument("--model", type=Path, required=True)
+    trk.add_argument("--observations", type=Path, required=True)
+    trk.add_argument("--backend", choices=["map", "mcmc", "pf"], default="map")
+    trk.add_argument("--no-prior", action="store_true", help="dynamics only, no pose prior")
+    trk.add_argument("--particles", type=int, default=1000, help="particle-filter size")
+    trk.add_argument("--jobs", type=int, default=1, help="worker processes (mcmc)")
+    trk.add_argument("--seed", type=int, default=0)
+    trk.add_argument("--out", type=Path, required=True)
+
+    ev = verb("evaluate", cmd_evaluate, "score a tracking result against ground truth (JSON)")
+    ev.add_argument("--truth", type=Path, required=True)
+    ev.add_argument("--result", type=Path, required=True)
+    ev.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+
+    pl = verb("plot-latent", cmd_plot_latent, "plot a prior's latent space (paper Fig. 2)")
+    pl.add_argument("--model", type=Path, required=True)
+    pl.add_argument("--out", type=Path, required=True)
+
+    rn = verb("render", cmd_render, "render a tracking result as MP4 or a PNG strip")
+    rn.add_argument("--model", type=Path, required=True)
+    rn.add_argument("--result", type=Path, required=True)
+    rn.add_argument("--observations", type=Path, default=None)
+    rn.add_argument("--camera-from", type=Path, default=None, help="observation file to take the camera from")
+    rn.add_argument("--style", choices=["skeleton", "volumetric"], default="volumetric")
+    rn.add_argument("--out", type=Path, required=True)
+
+    dg = verb("diagnose", cmd_diagnose, "posterior diagnostics of a sampled tracking result")
+    dg.add_argument("--result", type=Path, required=True)
+    dg.add_argument("--truth", type=Path, default=None)
+    dg.add_argument("--out", type=Path, required=True)
+
+    im = verb("import", cmd_import, "convert COCO-17 or OpenPose BODY_25 keypoints into an observation file")
+    im.add_argument("--format", choices=["coco", "openpose"], required=True)
+    im.add_argument("--input", type=Path, required=True, help="COCO results JSON or OpenPose JSON folder")
+    im.add_argument("--skeleton", choices=["asf", "bvh"], default="asf", help="joint naming to map onto")
+    im.add_argument("--camera-from", type=Path, required=True, help="observation file giving camera and image size")
+    im.add_argument("--fps", type=float, default=None)
+    im.add_argument("--out", type=Path, required=True)
+
+    dm = verb("demo", cmd_demo, "train, track with the three backends and write a report")
+    dm.add_argument("--out", type=Path, default=Path("sgprob-demo"))
+    dm.add_argument("--quick", action="store_true", help="reduced settings (used by the tests)")
+    dm.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        print(args.handler(args))
+    except SgprobError as error:
+        print(f"sgprob: error: {error}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except OSError as error:
+        print(f"sgprob: error: {error.filename or ''}: {error.strerror or error}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,410 @@
+"""Ensemble MCMC backend (emcee), model-agnostic: it sees only a :class:`~sgprob.logdensity.LogDensity`.
+
+Typical use, starting from a MAP point ``theta_map``::
+
+    state = init(density, theta_map, scale=1e-3, rng=0)
+    result = run(state, density, min_steps=500, max_steps=20_000)
+    result.samples          # (S, n) draws after burn-in and thinning
+    result.ess, result.tau  # per-dimension effective sample size and autocorrelation time
+
+Choices (see docs/inference.md for the measurements behind them):
+
+- **Run length** is not a fixed guess: the chain runs until it is longer than ``tau_factor`` (50) times the
+  integrated autocorrelation time τ of every dimension *and* τ changed by less than ``tau_rtol`` (1 %) since
+  the last check, emcee's documented convergence rule. τ is emcee's ``get_autocorr_time(tol=0)`` estimator
+  (the autocorrelation function averaged over walkers, Sokal's automatic window c = 5), computed by
+  :func:`integrated_time` with one vectorised FFT.
+- **Burn-in** is ``ceil(2 max τ)`` steps, **thinning** ``max(1, floor(min τ / 2))`` steps.
+- **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
+  after burn-in: the number of post-burn-in walker positions divided by the autocorrelation time. Thinning
+  does not change it.
+- **Moves**: :func:`default_moves` - a differential-evolution mixture, 80 % ``DEMove`` and 20 %
+  ``DESnookerMove``, which gave a smaller τ than emcee's stretch move on correlated Gaussians (10-60 D).
+- **Randomness**: emcee draws from its own ``numpy.random.RandomState``, never the global one; :func:`init`
+  seeds it from the caller's Generator and the state carries it, so equal seeds give identical chains.
+- **Parallelism**: emcee's ``vectorize=True`` (one ``logp_batch`` call per half-ensemble) and ``pool`` are
+  exclusive. ``run(..., pool=pool)`` evaluates ``density.logp`` through ``pool.map`` (only worth it for
+  expensive, non-vectorised densities); to spread independent problems (e.g. frames) over cores use
+  :func:`map_frames`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+
+import emcee
+import numpy as np
+import scipy.fft
+
+from sgprob.errors import InputError
+from sgprob.logdensity import LogDensity, ParameterLayout, as_theta
+
+__all__ = [
+    "EnsembleState",
+    "SamplingResult",
+    "default_moves",
+    "init",
+    "step",
+    "run",
+    "sample",
+    "to_inference_data",
+    "map_frames",
+    "integrated_time",
+]
+
+
+def integrated_time(chain, c: float = 5.0) -> np.ndarray:
+    """Integrated autocorrelation time per dimension of an ensemble chain ``(steps, walkers, n)``.
+
+    The same estimator as ``emcee.autocorr.integrated_time(chain, c=c, tol=0)`` (the normalised
+    autocorrelation function averaged over walkers, summed up to Sokal's automatic window, the first
+    lag m with m >= c·τ(m)), computed with one FFT over all walkers and dimensions instead of one per
+    (walker, dimension): the convergence checks otherwise cost as much as the sampling itself.
+    Returns ``(n,)`` in steps; NaN for a dimension where some walker never moved.
+    """
+    x = np.asarray(chain, dtype=float)
+    if x.ndim != 3 or x.shape[0] < 2:
+        raise InputError(f"chain must have shape (steps >= 2, walkers, n), got {x.shape}")
+    steps, _, n = x.shape
+    # Any zero padding to >= 2·steps − 1 gives the same (linear) autocorrelation as emcee's power of two.
+    nfft = scipy.fft.next_fast_len(2 * steps - 1, real=True)
+    xt = np.ascontiguousarray(np.moveaxis(x - x.mean(axis=0), 0, -1))  # (walkers, n, steps): FFT on the fast axis
+    f = scipy.fft.rfft(xt, n=nfft, axis=-1)
+    acf = scipy.fft.irfft(f * f.conj(), n=nfft, axis=-1)[..., :steps]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acf = (acf / acf[..., :1]).mean(axis=0).T  # (steps, n)
+    taus = 2.0 * np.cumsum(acf, axis=0) - 1.0
+    past = np.arange(steps)[:, None] >= c * taus
+    window = np.where(past.any(axis=0), past.argmax(axis=0), steps - 1)
+    return taus[window, np.arange(n)]
+
+
+def _seed_random_state(rng: np.random.Generator):
+    """A fresh RandomState state for emcee, seeded from ``rng`` (the global RNG is not touched)."""
+    return np.random.RandomState(int(rng.integers(0, 2**32, dtype=np.uint64))).get_state()
+
+
+@dataclass
+class EnsembleState:
+    """The position of an ensemble: ``coords (W, n)``, their ``log_prob (W,)`` and emcee's RNG state."""
+
+    coords: np.ndarray
+    log_prob: np.ndarray
+    random_state: tuple = field(repr=False)
+
+    @property
+    def n_walkers(self) -> int:
+        return int(self.coords.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.coords.shape[1])
+
+    def _emcee_state(self) -> emcee.State:
+        return emcee.State(self.coords.copy(), log_prob=self.log_prob.copy(), random_state=self.random_state)
+
+
+@dataclass
+class SamplingResult:
+    """The output of :func:`run`.
+
+    Attributes
+    ----------
+    chain : (W, S_w, n) retained draws per walker (after burn-in and thinning); ``samples`` flattens it.
+    chain_log_prob : (W, S_w) their log densities.
+    acceptance_fraction : (W,) over the whole run.
+    tau : (n,) integrated autocorrelation time in steps, estimated after burn-in.
+    ess : (n,) effective sample size, ``n_walkers · (n_steps − burn_in) / tau``.
+    n_steps, burn_in, thin : steps run, discarded, and the thinning interval.
+    converged : whether the τ rule was met before ``max_steps``.
+    state : the final ensemble, to continue sampling.
+    """
+
+    chain: np.ndarray
+    chain_log_prob: np.ndarray
+    acceptance_fraction: np.ndarray
+    tau: np.ndarray
+    ess: np.ndarray
+    n_steps: int
+    burn_in: int
+    thin: int
+    converged: bool
+    state: EnsembleState = field(repr=False)
+
+    @property
+    def samples(self) -> np.ndarray:
+        """(S, n) all retained draws, walker-major."""
+        return self.chain.reshape(-1, self.chain.shape[-1])
+
+    @property
+    def log_prob(self) -> np.ndarray:
+        """(S,) the log densities of :attr:`samples`."""
+        return self.chain_log_prob.reshape(-1)
+
+    def mean(self) -> np.ndarray:
+        return self.samples.mean(axis=0)
+
+    def mcse(self) -> np.ndarray:
+        """(n,) Monte Carlo standard error of the posterior mean, ``std / sqrt(ess)``."""
+        return self.samples.std(axis=0, ddof=1) / np.sqrt(self.ess)
+
+    def quantiles(self, q=(0.05, 0.95)) -> np.ndarray:
+        """(len(q), n) marginal quantiles of the samples."""
+        return np.quantile(self.samples, np.asarray(q, dtype=float), axis=0)
+
+
+def default_moves() -> list:
+    """Fresh instances of the default proposal mixture: 80 % DEMove, 20 % DESnookerMove."""
+    return [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]
+
+
+def _check_density(density: LogDensity) -> int:
+    for attr in ("dim", "logp", "logp_batch"):
+        if not hasattr(density, attr):
+            raise InputError(f"density must follow the LogDensity protocol; it has no '{attr}'")
+    dim = int(density.dim)
+    if dim < 1:
+        raise InputError(f"density.dim must be >= 1, got {dim}")
+    return dim
+
+
+def init(
+    density: LogDensity,
+    center,
+    scale=1e-3,
+    n_walkers: int | None = None,
+    rng=None,
+    max_tries: int = 100,
+) -> EnsembleState:
+    """Place walkers in a small Gaussian ball around ``center``.
+
+    Parameters
+    ----------
+    density : the target.
+    center : (n,) e.g. the MAP point.
+    scale : float or (n,), standard deviation of the ball per dimension (in θ units); small, so the
+        walkers start in the mode, yet they must be linearly independent, which emcee's moves need.
+    n_walkers : default ``max(2n + 2, 32)``, rounded up to even (emcee's moves split the ensemble in two).
+    rng : Generator | int | None; draws the ball and seeds emcee's own RandomState.
+    max_tries : walkers landing where logp is not finite are redrawn, at most this many rounds.
+    """
+    n = _check_density(density)
+    rng = np.random.default_rng(rng)
+    center = as_theta(center, n, "center")
+    scale = np.broadcast_to(np.asarray(scale, dtype=float), (n,)) if np.ndim(scale) == 0 else \
+        as_theta(scale, n, "scale")
+    if not np.all(np.isfinite(center)):
+        raise InputError("center must be finite")
+    if np.any(scale <= 0) or not np.all(np.isfinite(scale)):
+        raise InputError("scale must be positive and finite")
+    w = max(2 * n + 2, 32) if n_walkers is None else int(n_walkers)
+    if w < 2 * n:
+        raise InputError(f"n_walkers must be at least 2 * dim = {2 * n}, got {w}")
+    w += w % 2
+    coords = center + scale * rng.standard_normal((w, n))
+    log_prob = np.asarray(density.logp_batch(coords), dtype=float)
+    for _ in range(max_tries):
+        bad = ~np.isfinite(log_prob)
+        if not bad.any():
+            break
+        coords[bad] = center + scale * rng.standard_normal((int(bad.sum()), n))
+        log_prob[bad] = density.logp_batch(coords[bad])
+    else:
+        raise InputError(f"logp is not finite around center for {int((~np.isfinite(log_prob)).sum())} of "
+                         f"{w} walkers after {max_tries} tries; is center inside the support?")
+    return EnsembleState(coords, log_prob, _seed_random_state(rng))
+
+
+def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> emcee.EnsembleSampler:
+    n = _check_density(density)
+    if state.dim != n:
+        raise InputError(f"state has dimension {state.dim} but density.dim is {n}")
+    moves = default_moves() if moves is None else moves
+    if pool is None:
+        return emcee.EnsembleSampler(state.n_walkers, n, density.logp_batch, moves=moves, vectorize=True)
+    return emcee.EnsembleSampler(state.n_walkers, n, density.logp, moves=moves, pool=pool)
+
+
+def step(
+    state: EnsembleState, density: LogDensity, n_steps: int = 1, moves=None, pool=None
+) -> tuple[EnsembleState, np.ndarray, np.ndarray]:
+    """Advance the ensemble ``n_steps`` steps; return ``(new_state, chain (n_steps, W, n), log_prob (n_steps, W))``."""
+    if int(n_steps) < 1:
+        raise InputError(f"n_steps must be >= 1, got {n_steps}")
+    sampler = _make_sampler(state, density, moves, pool)
+    last = sampler.run_mcmc(state._emcee_state(), int(n_steps), skip_initial_state_check=True)
+    new = EnsembleState(np.array(last.coords), np.array(last.log_prob), sampler.random_state)
+    return new, sampler.get_chain(), sampler.get_log_prob()
+
+
+def run(
+    state: EnsembleState,
+    density: LogDensity,
+    min_steps: int = 500,
+    max_steps: int = 20_000,
+    tau_factor: float = 50.0,
+    check_every: int = 100,
+    tau_rtol: float = 0.01,
+    moves=None,
+    rng=None,
+    progress: bool = False,
+    pool=None,
+) -> SamplingResult:
+    """Sample until the chain is ``tau_factor`` autocorrelation times long (see the module docstring).
+
+    Parameters
+    ----------
+    state : from :func:`init` (or a previous result's ``state``).
+    density : the target; ``logp_batch`` is called on half-ensembles ``(W/2, n)``.
+    min_steps, max_steps : bounds on the number of steps; τ is checked every ``check_every`` steps
+        once ``min_steps`` is reached. A run stopped by ``max_steps`` has ``converged=False``.
+    tau_factor, tau_rtol : the convergence rule, ``n_steps > tau_factor · τ_i`` and
+        ``|Δτ_i| / τ_i < tau_rtol`` for every dimension i.
+    moves : emcee moves (a move or a list of ``(move, weight)``); default :func:`default_moves`.
+    rng : if given, re-seeds emcee's RandomState from it; otherwise the state's RNG state continues.
+    progress : show a tqdm bar.
+    pool : an object with ``map``; then ``density.logp`` is evaluated walker by walker through it.
+    """
+    min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
+    if not (1 <= min_steps <= max_steps):
+        raise InputError(f"need 1 <= min_steps <= max_steps, got {min_steps}, {max_steps}")
+    if check_every < 1:
+        raise InputError(f"check_every must be >= 1, got {check_every}")
+    if tau_factor <= 0 or tau_rtol <= 0:
+        raise InputError("tau_factor and tau_rtol must be positive")
+    if rng is not None:
+        state = replace(state, random_state=_seed_random_state(np.random.default_rng(rng)))
+    sampler = _make_sampler(state, density, moves, pool)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=max_steps, unit="step", desc="mcmc")
+    old_tau = None
+    converged = False
+    start = state._emcee_state()
+    try:
+        # Chunks keep emcee's storage at the steps actually run (it preallocates a whole call's length).
+        next_check = min_steps
+        while sampler.iteration < max_steps:
+            chunk = min(next_check, max_steps) - sampler.iteration
+            sampler.run_mcmc(start, chunk, skip_initial_state_check=True)
+            start = None
+            if bar is not None:
+                bar.update(chunk)
+            tau = integrated_time(sampler.get_chain())
+            finite = bool(np.all(np.isfinite(tau)))
+            if finite and old_tau is not None:
+                converged = bool(np.all(tau_factor * tau < sampler.iteration)
+                                 and np.all(np.abs(old_tau - tau) < tau_rtol * tau))
+                if converged:
+                    break
+            old_tau = tau
+            next_check = sampler.iteration + check_every
+            if finite:
+                # The length rule cannot hold before tau_factor·τ steps: skip the checks until one
+                # interval before that (each check costs O(chain length)).
+                needed = check_every * int(tau_factor * tau.max() // check_every) - check_every
+                next_check = max(next_check, needed)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    n_steps = int(sampler.iteration)
+    tau_full = integrated_time(sampler.get_chain())
+    if np.all(np.isfinite(tau_full)):
+        burn = int(math.ceil(2.0 * tau_full.max()))
+        thin = max(1, int(0.5 * tau_full.min()))
+    else:
+        burn, thin = n_steps // 2, 1
+    # An unconverged short run may have 2τ > n_steps; keep at least the second half.
+    burn = min(burn, n_steps // 2)
+    tau = integrated_time(sampler.get_chain(discard=burn))
+    ess = state.n_walkers * (n_steps - burn) / tau
+    chain = np.swapaxes(sampler.get_chain(discard=burn, thin=thin), 0, 1)
+    chain_lp = sampler.get_log_prob(discard=burn, thin=thin).T
+    last = sampler.get_last_sample()
+    final = EnsembleState(np.array(last.coords), np.array(last.log_prob), sampler.random_state)
+    return SamplingResult(
+        chain=np.ascontiguousarray(chain),
+        chain_log_prob=np.ascontiguousarray(chain_lp),
+        acceptance_fraction=np.asarray(sampler.acceptance_fraction, dtype=float),
+        tau=np.asarray(tau, dtype=float),
+        ess=np.asarray(ess, dtype=float),
+        n_steps=n_steps,
+        burn_in=burn,
+        thin=thin,
+        converged=converged,
+        state=final,
+    )
+
+
+def sample(density: LogDensity, center, scale=1e-3, n_walkers: int | None = None, rng=None, **run_kwargs
+           ) -> SamplingResult:
+    """:func:`init` then :func:`run`, with one seed."""
+    rng = np.random.default_rng(rng)
+    return run(init(density, center, scale, n_walkers, rng), density, **run_kwargs)
+
+
+def to_inference_data(result: SamplingResult, names: Sequence[str] | ParameterLayout | None = None):
+    """An ``arviz.InferenceData`` of the retained draws; ArviZ chains are the walkers.
+
+    ``names``: one name per dimension, or a :class:`ParameterLayout` (one variable per block, with a
+    ``<block>_dim`` dimension), or None for ``theta`` with one ``theta_dim`` dimension.
+    """
+    import arviz as az
+
+    chain = result.chain
+    n = chain.shape[-1]
+    if names is None:
+        posterior = {"theta": chain}
+        dims = {"theta": ["theta_dim"]}
+    elif isinstance(names, ParameterLayout):
+        if names.size != n:
+            raise InputError(f"layout has size {names.size} but the samples have dimension {n}")
+        posterior = {b: chain[..., sl] for b, sl in names.slices.items()}
+        dims = {b: [f"{b}_dim"] for b in names.names}
+    else:
+        names = list(names)
+        if len(names) != n or len(set(names)) != n:
+            raise InputError(f"names must be {n} distinct strings, got {len(names)}")
+        posterior = {str(nm): chain[..., i] for i, nm in enumerate(names)}
+        dims = None
+    return az.from_dict(
+        posterior=posterior,
+        sample_stats={"lp": result.chain_log_prob},
+        dims=dims,
+        attrs={"n_steps": result.n_steps, "burn_in": result.burn_in, "thin": result.thin,
+               "converged": int(result.converged), "sampler": "emcee"},
+    )
+
+
+def map_frames(func: Callable, items: Iterable, n_jobs: int | None = None, seed=None) -> list:
+    """``[func(item, rng_i) for item in items]`` over processes, with a deterministic Generator per item.
+
+    ``rng_i`` comes from ``numpy.random.SeedSequence(seed).spawn(len(items))[i]``, so the results do not
+    depend on ``n_jobs`` or on scheduling. ``func`` and the items must be picklable (a module-level
+    function). ``n_jobs=None`` uses all cores; ``n_jobs=1`` runs in this process.
+    """
+    items = list(items)
+    if seed is None or isinstance(seed, (int, np.integer)):
+        seq = np.random.SeedSequence(seed)
+    elif isinstance(seed, np.random.SeedSequence):
+        seq = seed
+    elif isinstance(seed, np.random.Generator):
+        seq = np.random.SeedSequence(int(seed.integers(0, 2**63)))
+    else:
+        raise InputError(f"seed must be an int, SeedSequence, Generator or None, got {type(seed).__name__}")
+    rngs = [np.random.default_rng(s) for s in seq.spawn(len(items))]
+    n_jobs = (os.cpu_count() or 1) if n_jobs is None else int(n_jobs)
+    if n_jobs < 1:
+        raise InputError(f"n_jobs must be >= 1, got {n_jobs}")
+    if n_jobs == 1 or len(items) <= 1:
+        return [func(it, r) for it, r in zip(items, rngs)]
+    with ProcessPoolExecutor(max_workers=min(n_jobs, len(items))) as ex:
+        return list(ex.map(func, items, rngs))

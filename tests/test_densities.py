@@ -1,0 +1,235 @@
+"""Frame log-density components: values against hand computations, analytic gradients against
+finite differences, batch vs. single evaluation - on the real CMU skeletons (35.asf, golf BVH)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sgprob.camera import Camera
+from sgprob.densities import (
+    FramePosterior,
+    PosePrior,
+    ReprojectionLikelihood,
+    SecondOrderDynamics,
+    dynamics_sigmas,
+    frame_layout,
+)
+from sgprob.errors import InputError
+from sgprob.logdensity import check_batch_consistency, check_gradient
+from sgprob.mocap import PoseLayout, read_amc, read_asf, read_bvh
+from sgprob.models import PPCA, SGPLVM
+
+WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "thorax", "head", "lradius", "rradius"]
+GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+
+
+@pytest.fixture(scope="module", params=["walk", "golf"])
+def scene(request, cmu_dir):
+    """(skeleton, pose layout, camera, keypoint indices, channels (T, C)) of a real motion."""
+    if request.param == "walk":
+        skeleton = read_asf(cmu_dir / "35" / "35.asf")
+        motion = read_amc(cmu_dir / "35" / "35_01.amc", skeleton).frames(0, 120, 4)
+        names = WALK_KEYPOINTS
+    else:
+        motion = read_bvh(cmu_dir / "golf" / "cmuGolf.bvh").frames(80, 400, 8)
+        skeleton = motion.skeleton
+        names = GOLF_KEYPOINTS
+    layout = PoseLayout.from_motion(motion)
+    camera = Camera.preset("face", motion.positions(), skeleton)
+    return skeleton, layout, camera, skeleton.indices(names), motion.channels
+
+
+def _theta(layout, channels, t, latent=()):
+    G, y = layout.split(channels[t:t + 1])
+    return np.r_[G[0], y[0], np.asarray(latent, dtype=float)]
+
+
+def _observe(skeleton, camera, kidx, channels, t):
+    return camera.project(skeleton.forward(channels[t])[kidx])
+
+
+def test_reprojection_is_zero_at_truth_and_matches_hand_value(scene):
+    skeleton, layout, camera, kidx, channels = scene
+    uv = _observe(skeleton, camera, kidx, channels, 3)
+    conf = np.linspace(0.5, 1.0, len(kidx))
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf, sigma=3.0)
+    theta = _theta(layout, channels, 3)
+    assert lik.dim == 6 + len(layout.pose_names)
+    assert abs(lik.logp(theta)) < 1e-12
+    other = _theta(layout, channels, 6)
+    projected = _observe(skeleton, camera, kidx, channels, 6)
+    expected = -np.sum(conf * np.sum((uv - projected) ** 2, axis=1)) / (2 * 9.0)
+    assert lik.logp(other) == pytest.approx(expected, rel=1e-10)
+    assert expected < -1.0
+
+
+@pytest.mark.parametrize("robust", [None, 4.0])
+def test_reprojection_gradient_and_batch(scene, robust):
+    skeleton, layout, camera, kidx, channels = scene
+    uv = _observe(skeleton, camera, kidx, channels, 2)
+    rng = np.random.default_rng(0)
+    conf = rng.uniform(0.3, 1.0, len(kidx))
+    params = frame_layout(len(layout.pose_names), 2)
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf, sigma=3.0, robust=robust,
+                                 params=params)
+    theta = _theta(layout, channels, 5, latent=[0.3, -0.2])
+    assert check_gradient(lik, theta) < 1e-5
+    # The latent block does not enter the image term.
+    assert np.all(lik.logp_and_grad(theta)[1][params.slices["x"]] == 0)
+    thetas = np.array([_theta(layout, channels, t, latent=[0.0, 0.0]) for t in range(0, 12, 3)])
+    assert check_batch_consistency(lik, thetas) < 1e-9
+    values, grads = lik.logp_and_grad_batch(thetas)
+    for b, th in enumerate(thetas):
+        v, g = lik.logp_and_grad(th)
+        assert values[b] == pytest.approx(v, rel=1e-12)
+        np.testing.assert_allclose(grads[b], g, rtol=1e-10, atol=1e-10)
+
+
+def test_student_t_is_robust_to_an_outlier(scene):
+    skeleton, layout, camera, kidx, channels = scene
+    uv = _observe(skeleton, camera, kidx, channels, 2)
+    bad = uv.copy()
+    bad[0] += 200.0
+    conf = np.ones(len(kidx))
+    theta = _theta(layout, channels, 2)
+    gauss = ReprojectionLikelihood(skeleton, layout, camera, kidx, bad, conf).logp(theta)
+    student = ReprojectionLikelihood(skeleton, layout, camera, kidx, bad, conf, robust=4.0).logp(theta)
+    assert gauss == pytest.approx(-(200.0 ** 2 * 2) / 18.0)
+    # Bivariate t: -(ν+2)/2 log(1 + r²/(νσ²)), logarithmic instead of quadratic in the outlier.
+    assert student == pytest.approx(-3.0 * np.log1p(2 * 200.0 ** 2 / 36.0))
+
+
+def test_missing_keypoints_are_skipped(scene):
+    skeleton, layout, camera, kidx, channels = scene
+    uv = _observe(skeleton, camera, kidx, channels, 2)
+    conf = np.ones(len(kidx))
+    uv_missing = uv.copy()
+    uv_missing[1] = np.nan
+    conf_missing = conf.copy()
+    conf_missing[2] = 0.0
+    theta = _theta(layout, channels, 7)
+    full = ReprojectionLikelihood(skeleton, layout, camera, kidx[3:], uv[3:], conf[3:])
+    partial = ReprojectionLikelihood(skeleton, layout, camera, np.r_[kidx[:1], kidx[3:]],
+                                     np.vstack([uv[:1], uv[3:]]), np.r_[conf[:1], conf[3:]])
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv_missing, conf_missing)
+    assert lik.n_visible == len(kidx) - 2
+    assert lik.logp(theta) == pytest.approx(partial.logp(theta), rel=1e-12)
+    assert lik.logp(theta) < full.logp(theta)
+    assert check_gradient(lik, theta) < 1e-5
+    none = ReprojectionLikelihood(skeleton, layout, camera, kidx, np.full_like(uv, np.nan), conf)
+    value, grad = none.logp_and_grad(theta)
+    assert value == 0.0 and not grad.any()
+    assert np.all(none.logp_batch(theta[None]) == 0.0)
+
+
+def test_reprojection_rejects_bad_input(scene):
+    skeleton, layout, camera, kidx, channels = scene
+    uv = _observe(skeleton, camera, kidx, channels, 0)
+    conf = np.ones(len(kidx))
+    with pytest.raises(InputError):
+        ReprojectionLikelihood(skeleton, layout, camera, kidx, uv[:-1], conf)
+    with pytest.raises(InputError):
+        ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf, sigma=0.0)
+    with pytest.raises(InputError):
+        ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf, robust=-1.0)
+    with pytest.raises(InputError):
+        ReprojectionLikelihood(skeleton, layout, camera, np.r_[kidx[:-1], 10_000], uv, conf)
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf)
+    with pytest.raises(InputError):
+        lik.logp(np.zeros(3))
+    with pytest.raises(InputError):
+        lik.logp_batch(np.zeros(lik.dim))
+
+
+@pytest.fixture(scope="module")
+def walk_prior(cmu_dir):
+    """A small SGPLVM and PPCA on 20 poses of 35_01 with their layout (fast to fit)."""
+    skeleton = read_asf(cmu_dir / "35" / "35.asf")
+    motion = read_amc(cmu_dir / "35" / "35_01.amc", skeleton).frames(0, 160, 8)
+    layout = PoseLayout.from_motion(motion)
+    _, Y = layout.split(motion.channels)
+    sgplvm = SGPLVM().fit(Y, latent_dim=2, maxiter=50, n_outer=1)
+    ppca = PPCA().fit(Y, latent_dim=3)
+    return Y, sgplvm, ppca
+
+
+@pytest.mark.parametrize("kind", ["sgplvm", "ppca"])
+def test_pose_prior_gradient_and_value(walk_prior, kind):
+    Y, sgplvm, ppca = walk_prior
+    prior = sgplvm if kind == "sgplvm" else ppca
+    params = frame_layout(Y.shape[1], prior.latent_dim)
+    density = PosePrior(prior, params)
+    rng = np.random.default_rng(1)
+    x = prior.X[4] + 0.1 * rng.standard_normal(prior.latent_dim)
+    y = Y[5] + 0.02 * rng.standard_normal(Y.shape[1])
+    theta = params.pack(G=rng.standard_normal(6), y=y, x=x)
+    assert density.logp(theta) == pytest.approx(-float(prior.pose_nll(x, y)), rel=1e-12)
+    assert check_gradient(density, theta) < 1e-5
+    value, grad = density.logp_and_grad(theta)
+    assert not grad[params.slices["G"]].any()
+    thetas = params.pack(G=np.zeros(6), y=Y[:6], x=prior.X[:6])
+    assert check_batch_consistency(density, thetas) < 1e-9
+    # A training pose at its own latent is far more probable than the same pose at another's latent.
+    assert density.logp(thetas[0]) > density.logp(params.pack(G=np.zeros(6), y=Y[0], x=prior.X[10]))
+    with pytest.raises(InputError):
+        PosePrior(prior, frame_layout(Y.shape[1] + 1, prior.latent_dim))
+
+
+def test_dynamics_value_gradient_mean():
+    params = frame_layout(4, 2)
+    rng = np.random.default_rng(2)
+    prev2, prev1, theta = rng.standard_normal((3, params.size))
+    sG = np.linspace(0.01, 0.06, 6)
+    dyn = SecondOrderDynamics(prev1, prev2, sG, 0.1, params)
+    gy = np.r_[0:10]
+    np.testing.assert_allclose(dyn.mean, 2 * prev1[gy] - prev2[gy])
+    sigma = np.r_[sG, np.full(4, 0.1)]
+    expected = -0.5 * np.sum(((theta[gy] - (2 * prev1[gy] - prev2[gy])) / sigma) ** 2)
+    assert dyn.logp(theta) == pytest.approx(expected, rel=1e-12)
+    assert check_gradient(dyn, theta) < 1e-6
+    assert not dyn.logp_and_grad(theta)[1][10:].any()
+    assert check_batch_consistency(dyn, rng.standard_normal((5, params.size))) < 1e-10
+    with pytest.raises(InputError):
+        SecondOrderDynamics(prev1, prev2, sG, -1.0, params)
+    with pytest.raises(InputError):
+        SecondOrderDynamics(prev1, prev2, np.ones(5), 0.1, params)
+
+
+def test_dynamics_sigmas_from_second_differences():
+    t = np.arange(30)[:, None]
+    G = np.hstack([0.01 * t, 0.001 * t ** 2, np.zeros((30, 4))])  # constant velocity, constant acceleration
+    y = 0.1 * np.sin(0.3 * t) * np.ones((1, 3))
+    sG, sy = dynamics_sigmas(G, y, scale=2.0, floor_G=(1e-4, 1e-3), floor_y=1e-5)
+    assert sG[0] == pytest.approx(1e-4)           # constant velocity: no residual, floor
+    assert sG[1] == pytest.approx(2 * 0.002)      # second difference of 0.001 t² is 0.002
+    assert sG[3] == pytest.approx(1e-3)
+    rms = np.sqrt(np.mean(np.diff(y[:, 0], 2) ** 2))
+    np.testing.assert_allclose(sy, 2 * rms)
+    with pytest.raises(InputError):
+        dynamics_sigmas(G[:2], y[:2])
+
+
+def test_frame_posterior_sums_and_weights_the_prior(scene, walk_prior):
+    skeleton, layout, camera, kidx, channels = scene
+    Y, sgplvm, _ = walk_prior
+    if len(layout.pose_names) != Y.shape[1]:
+        # The golf skeleton has another pose space; the walk prior only fits the walk scene.
+        pytest.skip("prior trained on the walk skeleton")
+    params = frame_layout(Y.shape[1], 2)
+    uv = _observe(skeleton, camera, kidx, channels, 4)
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, np.ones(len(kidx)), params=params)
+    prior = PosePrior(sgplvm, params)
+    thetas = [_theta(layout, channels, t, latent=sgplvm.X[t]) for t in (1, 2, 3)]
+    dyn = SecondOrderDynamics(thetas[1], thetas[0], 0.02, 0.05, params)
+    post = FramePosterior([lik, prior, dyn], prior_weight=0.3)
+    theta = thetas[2]
+    assert post.logp(theta) == pytest.approx(lik.logp(theta) + 0.3 * prior.logp(theta) + dyn.logp(theta))
+    assert check_gradient(post, theta) < 1e-5
+    assert check_batch_consistency(post, np.array(thetas)) < 1e-8
+    full = post.with_prior_weight(1.0)
+    assert full.logp(theta) - post.logp(theta) == pytest.approx(0.7 * prior.logp(theta))
+    with pytest.raises(InputError):
+        FramePosterior([lik, SecondOrderDynamics(np.zeros(9), np.zeros(9), 1.0, 1.0, frame_layout(3, 0))])
+    with pytest.raises(InputError):
+        FramePosterior([])

@@ -1,0 +1,126 @@
+"""The MAP tracker: δ-coordinates, first frames, missing frames, errors, and accuracy on a short
+held-out walk segment (observed from simulated keypoints)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood, frame_layout
+from sgprob.errors import InputError
+from sgprob.inference import map as map_backend
+from sgprob.logdensity import check_gradient
+from sgprob.mocap import PoseLayout, read_amc, read_asf
+from sgprob.models import SGPLVM
+from sgprob.observations import Observations, simulate
+from sgprob.results import evaluate
+
+KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "thorax", "head", "lradius", "rradius"]
+
+
+@pytest.fixture(scope="module")
+def walk(cmu_dir):
+    """A walk prior (SGPLVM, q=2) trained on one cycle of 35_01 and a bundle-like object."""
+    skeleton = read_asf(cmu_dir / "35" / "35.asf")
+    motion = read_amc(cmu_dir / "35" / "35_01.amc", skeleton)
+    train = motion.frames(0, 140)
+    layout = PoseLayout.from_motion(train)
+    poses = layout.split(train.channels[np.round(np.linspace(0, 139, 30)).astype(int)])[1]
+    prior = SGPLVM().fit(poses, latent_dim=2)
+    bundle = SimpleNamespace(prior=prior, skeleton=skeleton, layout=layout, training_poses=poses)
+    return bundle, motion
+
+
+@pytest.fixture(scope="module")
+def walk_obs(walk):
+    bundle, motion = walk
+    # 12 frames at 30 fps, starting half-way between training poses.
+    return simulate(motion, KEYPOINTS, camera="face", noise=3.0, rng=1, start=142, stop=190, step=4,
+                    layout=bundle.layout)
+
+
+def test_delta_coordinates_round_trip_and_gradient(walk):
+    bundle, motion = walk
+    prior = bundle.prior
+    params = frame_layout(prior.pose_dim, prior.latent_dim)
+    coords = map_backend.DeltaCoordinates(prior, params)
+    rng = np.random.default_rng(3)
+    theta = params.pack(G=rng.standard_normal(6) * 0.1, y=bundle.training_poses[3] + 0.01, x=prior.X[3] + 0.05)
+    np.testing.assert_allclose(coords.to_theta(coords.to_phi(theta)), theta, atol=1e-10)
+    # The prior's quadratic term becomes |δ|²/2 in φ (W(y − f)/σ = δ).
+    phi = coords.to_phi(theta)
+    mean, var = prior.predict(theta[params.slices["x"]])
+    quad = np.sum((prior.W * (theta[params.slices["y"]] - mean)) ** 2) / (2 * var)
+    assert 0.5 * np.sum(phi[params.slices["y"]] ** 2) == pytest.approx(quad, rel=1e-10)
+    # The wrapped density's gradient (vjp through f, σ and W) matches finite differences.
+    skeleton, layout = bundle.skeleton, bundle.layout
+    obs, _ = simulate(motion, KEYPOINTS, camera="side", noise=0.0, start=20, stop=21)
+    lik = ReprojectionLikelihood(skeleton, layout, obs.camera, skeleton.indices(KEYPOINTS), obs.uv[0],
+                                 obs.confidence[0], params=params)
+    wrapped = coords.wrap(FramePosterior([lik, PosePrior(prior, params)]))
+    assert check_gradient(wrapped, phi) < 1e-5
+    assert wrapped.logp(phi) == pytest.approx(FramePosterior([lik, PosePrior(prior, params)]).logp(theta))
+
+
+def test_track_shapes_and_accuracy(walk, walk_obs):
+    bundle, _ = walk
+    obs, truth = walk_obs
+    result = map_backend.track(bundle, obs)
+    T, J = truth.joints3d.shape[:2]
+    assert result.joints3d.shape == (T, J, 3)
+    assert result.latent.shape == (T, 2) and result.pose.shape == (T, bundle.training_poses.shape[1])
+    assert result.root.shape == (T, 6) and result.backend == "map" and result.prior == "sgplvm"
+    assert np.all(np.isfinite(result.log_posterior)) and np.all(result.runtime_s > 0)
+    assert result.extras["missing_frames"].size == 0
+    metrics = evaluate(truth, result)
+    # Held-out frames of the same walk, 3 px noise: the tracker stays within a few centimetres.
+    assert metrics["mpjpe_mm"] < 60.0, metrics
+    no_prior = map_backend.track(bundle, obs, use_prior=False)
+    assert no_prior.prior == "none" and no_prior.latent is None
+    assert evaluate(truth, no_prior)["mpjpe_root_relative_mm"] > metrics["mpjpe_root_relative_mm"]
+
+
+def test_missing_frames_are_predicted_and_flagged(walk, walk_obs):
+    bundle, _ = walk
+    obs, truth = walk_obs
+    uv = obs.uv.copy()
+    conf = obs.confidence.copy()
+    uv[[0, 6]] = np.nan
+    conf[[0, 6]] = 0.0
+    uv[7, :5] = np.nan  # partially observed frame: tracked normally
+    holes = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
+                         uv=uv, confidence=conf, init=obs.init)
+    result = map_backend.track(bundle, holes)
+    np.testing.assert_array_equal(result.extras["missing_frames"], [0, 6])
+    assert np.all(np.isfinite(result.joints3d))
+    # A single missing frame mid-walk is bridged by the dynamics, not lost.
+    err = np.linalg.norm(result.joints3d - truth.joints3d, axis=-1).mean(axis=1) * 1000
+    assert err[6] < 150.0, err
+
+
+def test_step_is_functional_and_validates(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    state = map_backend.init(bundle, obs)
+    first = map_backend.step(state, obs.uv[0], obs.confidence[0])
+    again = map_backend.step(state, obs.uv[0], obs.confidence[0])
+    assert state.t == 0 and state.estimate is None and first.t == 1
+    np.testing.assert_array_equal(first.estimate.theta, again.estimate.theta)
+    with pytest.raises(InputError):
+        map_backend.step(first, obs.uv[1][:-1], obs.confidence[1])
+
+
+def test_bad_observations_raise_input_error(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    unknown = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera,
+                           keypoints=["lfemur", "no_such_joint"] + obs.keypoints[2:], uv=obs.uv,
+                           confidence=obs.confidence, init=obs.init)
+    with pytest.raises(InputError, match="no_such_joint"):
+        map_backend.track(bundle, unknown)
+    no_init = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
+                           uv=obs.uv, confidence=obs.confidence, init=None)
+    with pytest.raises(InputError, match="init"):
+        map_backend.init(bundle, no_init)
