@@ -3,7 +3,7 @@
 Usage: ``SGPROB_DATA_DIR=/path/to/cmu python benchmarks/bench_fk.py [--repeats N]``
 
 The motion is 35.asf with the frames of 35_01.amc tiled to 1000 frames. Prints the median (and
-minimum) wall time over repeats with timeit, and machine information. Target: forward <= 20 ms.
+minimum) wall time over repeats with timeit, the median CPU time, and machine information. Target: forward <= 20 ms.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import time
 import timeit
 
 import numpy as np
@@ -19,9 +20,9 @@ from sgprob.data import find_trial
 from sgprob.mocap import read_amc, read_asf
 
 
-def bench(fn, repeats: int, number: int) -> tuple[float, float]:
+def bench(fn, repeats: int, number: int, timer=time.perf_counter) -> tuple[float, float]:
     """(median, min) seconds per call."""
-    times = np.array(timeit.repeat(fn, repeat=repeats, number=number)) / number
+    times = np.array(timeit.repeat(fn, repeat=repeats, number=number, timer=timer)) / number
     return float(np.median(times)), float(times.min())
 
 
@@ -46,10 +47,12 @@ def main() -> None:
         ("forward (1 frame)", lambda: sk.forward(channels[0]), 50),
         ("jacobian (1 frame)", lambda: sk.jacobian(channels[0]), 50),
     ]
+    # CPU time is reported too: on a shared, loaded machine wall time mostly measures waiting.
     for label, fn, number in cases:
         fn()  # warm-up
         med, best = bench(fn, args.repeats, number)
-        print(f"{label:34s} median {med * 1e3:8.3f} ms   min {best * 1e3:8.3f} ms")
+        cpu, _ = bench(fn, args.repeats, number, timer=time.process_time)
+        print(f"{label:34s} wall median {med * 1e3:8.3f} ms  min {best * 1e3:8.3f} ms   cpu median {cpu * 1e3:8.3f} ms")
     med, _ = bench(lambda: sk.forward(channels), args.repeats, 1)
     print(f"forward target <= 20 ms: {'met' if med <= 0.020 else 'NOT met'} ({med * 1e3:.2f} ms)")
 

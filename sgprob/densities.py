@@ -205,40 +205,62 @@ class _KeypointKinematics:
 class PosePrior:
     """``log p(x, y | M) = −L(x, y)`` for an SGPLVM or PPCA prior (paper eqs. 5 and 10).
 
+    ``L = |W(y − f(x))|² / (2σ²(x)) + (D/2) ln σ²(x) + |x|²/2``. With ``variance_weight = v`` the
+    middle term is multiplied by ``v``: ``v = 1`` is eq. 5; ``v = 0`` is the density of the
+    non-centred coordinates ``(δ, x)``, ``y = f(x) + σ(x) δ / W`` (eq. 5 plus the log-Jacobian
+    ``(D/2) ln σ²(x)`` of that change of variables), i.e. ``|δ|²/2 + |x|²/2``. The MAP point of eq. 5
+    is pulled towards the latent regions where σ(x) is smallest (with D ≈ 60, halving σ is worth
+    ``D ln 2 ≈ 42`` nats, more than a 3-pixel error on every keypoint); the mode in (δ, x) is not.
+
     Parameters
     ----------
     prior:
-        a fitted model with ``pose_nll(x (…,q), y (…,D)) -> (…,)`` and
-        ``pose_nll_grad(x (q,), y (D,)) -> (L, dL/dx (q,), dL/dy (D,))``.
+        a fitted model with ``pose_nll(x (…,q), y (…,D)) -> (…,)``,
+        ``pose_nll_grad(x, y) -> (L, dL/dx, dL/dy)`` and ``predict_grad(x) -> (f, σ², df/dx, dσ²/dx)``.
     params:
         the :class:`ParameterLayout` of θ; its pose and latent sizes must match the model.
+    variance_weight:
+        weight of the ``(D/2) ln σ²(x)`` term, in [0, 1].
     """
 
-    def __init__(self, prior, params: ParameterLayout):
+    def __init__(self, prior, params: ParameterLayout, variance_weight: float = 1.0):
         _, self._y, self._x = _blocks(params)
         if params.slices["y"].stop - params.slices["y"].start != prior.pose_dim or \
                 self._x.stop - self._x.start != prior.latent_dim:
             raise InputError(f"layout {params!r} does not match the prior "
                              f"(D={prior.pose_dim}, q={prior.latent_dim})")
+        if not (0.0 <= variance_weight <= 1.0):
+            raise InputError(f"variance_weight must lie in [0, 1], got {variance_weight}")
         self.prior = prior
         self.params = params
         self.dim = params.size
+        self.variance_weight = float(variance_weight)
+        self._relief = 0.5 * prior.pose_dim * (1.0 - self.variance_weight)
 
     def logp(self, theta) -> float:
-        theta = _as_theta(theta, self.dim)
-        return -float(self.prior.pose_nll(theta[self._x], theta[self._y]))
+        return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
         theta = _as_theta(theta, self.dim)
-        value, d_x, d_y = self.prior.pose_nll_grad(theta[self._x], theta[self._y])
+        x = theta[self._x]
+        value, d_x, d_y = self.prior.pose_nll_grad(x, theta[self._y])
+        value, d_x = float(value), np.array(d_x, dtype=float)
+        if self._relief:
+            _, var, _, d_var = self.prior.predict_grad(x)
+            value -= self._relief * float(np.log(var))
+            d_x -= self._relief * np.asarray(d_var) / var
         grad = np.zeros(self.dim)
         grad[self._y] = -np.asarray(d_y)
-        grad[self._x] = -np.asarray(d_x)
-        return -float(value), grad
+        grad[self._x] = -d_x
+        return -value, grad
 
     def logp_batch(self, thetas) -> np.ndarray:
         thetas = _as_thetas(thetas, self.dim)
-        return -np.asarray(self.prior.pose_nll(thetas[:, self._x], thetas[:, self._y]), dtype=float)
+        x = thetas[:, self._x]
+        value = np.asarray(self.prior.pose_nll(x, thetas[:, self._y]), dtype=float)
+        if self._relief:
+            value = value - self._relief * np.log(self.prior.predict(x)[1])
+        return -value
 
 
 class ReprojectionLikelihood:

@@ -14,7 +14,7 @@ from test_mocap_readers import SYNTH_ASF, synth_amc_text, synth_bvh_text
 
 AMC = synth_amc_text(n_frames=3)
 BVH = synth_bvh_text(n_frames=3)
-SPECIAL = ["", "0", "-1", "2", "3", "1e308", "-1e308", "nan", "inf", "x", "{", "}", "(", ")", "(1 2)",
+SPECIAL = ["", "0", "-1", "2", "3", "1e308", "-1e308", "1e-300", "1e-320", "nan", "inf", "x", "{", "}", "(", ")", "(1 2)",
            "begin", "end", "root", "ROOT", "JOINT", "End", "Site", "OFFSET", "CHANNELS", "MOTION",
            "Frames:", "Frame", "Time:", ":hierarchy", ":bonedata", ":root", ":DEGREES", "dof", "limits",
            "axis", "rx", "Xrotation", "Xposition", "\t", "\r", "é", "\ufffd"]

@@ -79,7 +79,7 @@ def test_track_shapes_and_accuracy(walk, walk_obs):
     assert metrics["mpjpe_mm"] < 60.0, metrics
     no_prior = map_backend.track(bundle, obs, use_prior=False)
     assert no_prior.prior == "none" and no_prior.latent is None
-    assert evaluate(truth, no_prior)["mpjpe_root_relative_mm"] > metrics["mpjpe_root_relative_mm"]
+    assert evaluate(truth, no_prior)["root_relative_mpjpe_mm"] > metrics["root_relative_mpjpe_mm"]
 
 
 def test_missing_frames_are_predicted_and_flagged(walk, walk_obs):

@@ -119,6 +119,7 @@ BVH_CASES = {
     "more frames": (BVH + BVH.splitlines()[-1] + "\n", 50, "'Frames: 3' but 4 frame lines"),
     "bad frame count": (set_line(BVH, 45, "Frames: three"), 45, "frame count must be an integer"),
     "zero frame time": (set_line(BVH, 46, "Frame Time: 0"), 46, "Frame Time must be positive"),
+    "denormal frame time": (set_line(BVH, 46, "Frame Time: 1e-320"), 46, "Frame Time must be positive"),
     "channel count": (set_line(BVH, 22, "      CHANNELS 3 Zrotation Yrotation"), 23, "unknown channel 'JOINT'"),
     "unknown channel": (set_line(BVH, 9, "    CHANNELS 3 Xrotation Yrotation Wrotation"), 9, "unknown channel 'Wrotation'"),
     "repeated channel": (set_line(BVH, 9, "    CHANNELS 3 Xrotation Yrotation Xrotation"), 9, "repeated"),
@@ -137,6 +138,15 @@ BVH_CASES = {
 def test_bad_bvh(case, tmp_path):
     text, line, match = BVH_CASES[case]
     check(read_bvh, tmp_path, text, line, match, "bad.bvh")
+
+
+def test_amc_overflow_after_units(tmp_path):
+    (tmp_path / "t.asf").write_text(replace(SYNTH_ASF, "length 0.5", "length 1e-300"))
+    sk = read_asf(tmp_path / "t.asf")
+    path = tmp_path / "t.amc"
+    path.write_text(set_line(AMC, 4, "root 0 1e10 0 0 0 0"))  # TX (order RZ TX TY RX TZ RY)
+    with pytest.raises(FormatError, match="overflow"):
+        read_amc(path, sk)
 
 
 def test_missing_files(tmp_path, synth_skeleton):

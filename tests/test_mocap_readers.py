@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
 
+from sgprob.errors import InputError
 from sgprob.mocap import load_motion, read_amc, read_asf, read_bvh, read_gpmat_mat
 
 INCH = 0.0254
@@ -225,8 +226,8 @@ def test_bone_lengths_constant(walk):
 
 
 def test_walk_heights_are_plausible(walk):
-    """35_01 is a walk on a level floor: toes touch a common floor; the CMU root (pelvis) is
-    measured at about 1.0 m for subject 35, the head top at about 1.65 m."""
+    """35_01 is a walk on a level floor: toes touch a common floor; the hip joints are at about
+    0.9 m (the CMU root, between and above them, at about 1.0 m), the head top at about 1.65 m."""
     P = walk.positions()
     sk = walk.skeleton
     lmin = P[:, sk.index("ltoes"), 1].min()
@@ -235,6 +236,9 @@ def test_walk_heights_are_plausible(walk):
     assert -0.03 < min(lmin, rmin) < 0.05
     root_h = P[:, 0, 1]
     assert 0.95 < np.median(root_h) < 1.05 and np.ptp(root_h) < 0.08
+    # The hip joint centres (end points of lhipjoint/rhipjoint) are at about 0.9 m.
+    for hip in ("lhipjoint", "rhipjoint"):
+        assert 0.85 < np.median(P[:, sk.index(hip), 1]) < 0.95
     assert 1.55 < P[:, sk.index("head"), 1].max() < 1.75
     # Walking along z: the root travels more than 3 m but stays within a few cm sideways.
     assert np.ptp(P[:, 0, 2]) > 3.0 and np.ptp(P[:, 0, 0]) < 0.15
@@ -261,6 +265,15 @@ def test_load_motion_and_frames(cmu_dir, walk):
     sub = m.frames(10, 50, 4)
     assert sub.n_frames == 10 and sub.fps == 30.0
     np.testing.assert_array_equal(sub.channels, walk.channels[10:50:4])
+    big = m.with_skeleton(m.skeleton.scaled(1.1))
+    np.testing.assert_array_equal(big.channels, m.channels)
+    assert big.skeleton.offsets[2, 1] == pytest.approx(1.1 * m.skeleton.offsets[2, 1])
+    with pytest.raises(InputError):
+        m.with_skeleton(read_bvh(cmu_dir / "golf" / "cmuGolf.bvh").skeleton)
+    with pytest.raises(InputError):
+        m.frames(400, 500)
+    with pytest.raises(InputError):
+        m.frames(step=0)
 
 
 # ----------------------------------------------------------------------------- BVH

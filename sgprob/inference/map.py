@@ -61,6 +61,8 @@ class MapConfig:
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised.
     prior_weights: continuation schedule of the prior weight (the last one should be 1).
     reparametrize: optimise ``[G, δ, x]`` (True) or ``[G, y, x]`` directly (False).
+    variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
+        of eq. 10; 0 (default) is the mode in the non-centred coordinates ``(G, δ, x)``.
     maxiter: L-BFGS iterations per stage. init_root_iters: iterations of the root-only fits.
     init_candidates: training poses kept from the root-only fits of frames 0 and 1.
     """
@@ -75,6 +77,7 @@ class MapConfig:
     n_starts: int = 3
     prior_weights: tuple[float, ...] = (0.1, 1.0)
     reparametrize: bool = True
+    variance_weight: float = 0.0
     maxiter: int = 100
     init_root_iters: int = 40
     init_candidates: int = 3
@@ -340,7 +343,7 @@ def step(state: MapState, uv, confidence) -> MapState:
     likelihood = _likelihood(model, uv, confidence)
     components = [likelihood]
     if model.prior is not None:
-        components.append(PosePrior(model.prior, model.params))
+        components.append(PosePrior(model.prior, model.params, cfg.variance_weight))
     history = state.history
     if len(history) >= 2:
         components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,

@@ -18,8 +18,8 @@ Choices (see docs/inference.md for the measurements behind them):
 - **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
   after burn-in: the number of post-burn-in walker positions divided by the autocorrelation time. Thinning
   does not change it.
-- **Moves**: :func:`default_moves` - a differential-evolution mixture, 80 % ``DEMove`` and 20 %
-  ``DESnookerMove``, which gave a smaller τ than emcee's stretch move on correlated Gaussians (10-60 D).
+- **Moves**: :func:`default_moves` - emcee's ``DEMove`` (differential evolution), which gave the smallest τ of
+  the moves tried on correlated 10-D and 30-D Gaussians (3x to 5x smaller than the default stretch move).
 - **Randomness**: emcee draws from its own ``numpy.random.RandomState``, never the global one; :func:`init`
   seeds it from the caller's Generator and the state carries it, so equal seeds give identical chains.
 - **Parallelism**: emcee's ``vectorize=True`` (one ``logp_batch`` call per half-ensemble) and ``pool`` are
@@ -158,8 +158,13 @@ class SamplingResult:
 
 
 def default_moves() -> list:
-    """Fresh instances of the default proposal mixture: 80 % DEMove, 20 % DESnookerMove."""
-    return [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]
+    """A fresh instance of the default proposal, emcee's ``DEMove`` (differential evolution).
+
+    On correlated Gaussians (condition number 1e4) it gave the smallest integrated autocorrelation time
+    of the moves tried: max τ 34 steps in 10-D and 101 in 30-D, against 41 / 110 for an 80/20
+    DEMove/DESnookerMove mixture and 113 / 508 for emcee's default StretchMove (docs/inference.md).
+    """
+    return [(emcee.moves.DEMove(), 1.0)]
 
 
 def _check_density(density: LogDensity) -> int:

@@ -12,7 +12,7 @@ The state-space model is given by two callables, vectorised over the N particles
 One :func:`step` proposes, weights, summarises (weighted mean and quantiles of the particles or of any
 function of them) and resamples when the effective sample size ``ESS = 1 / Σ w_i²`` falls below
 ``resample_threshold · N`` (0.5). Resampling uses ``filterpy.monte_carlo`` (systematic by default;
-stratified, residual, multinomial selectable). filterpy draws from the *global* numpy RNG, so each call is
+stratified, residual, multinomial selectable; 'residual' is our fix of filterpy's biased version). filterpy draws from the *global* numpy RNG, so each call is
 wrapped: the global state is saved, seeded from the caller's Generator, and restored afterwards - results are
 reproducible from a seed and the caller's global RNG stream is untouched (this is not thread-safe: do not
 resample from several threads of one process at once).
@@ -25,12 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.monte_carlo import (
-    multinomial_resample,
-    residual_resample,
-    stratified_resample,
-    systematic_resample,
-)
+from filterpy.monte_carlo import multinomial_resample, stratified_resample, systematic_resample
 from scipy.special import logsumexp
 
 from sgprob.errors import InputError
@@ -48,10 +43,28 @@ __all__ = [
     "weighted_quantile",
 ]
 
+def _residual_resample(weights: np.ndarray) -> np.ndarray:
+    """Residual resampling: floor(N·w_i) copies of particle i, the rest drawn multinomially from the residuals.
+
+    filterpy's ``residual_resample`` draws the remainder from ``w − floor(N·w)`` instead of
+    ``N·w − floor(N·w)`` (rlabbe/filterpy#290, open), which is biased; this keeps its scheme with the fix and
+    uses filterpy's multinomial sampler (global numpy RNG, seeded by the caller) for the random part.
+    """
+    n = weights.size
+    scaled = n * weights
+    copies = np.floor(scaled).astype(np.intp)
+    fixed = np.repeat(np.arange(n), copies)
+    rest = n - fixed.size
+    if rest == 0:
+        return fixed
+    residual = scaled - copies
+    return np.concatenate([fixed, multinomial_resample(residual / residual.sum())[:rest]])
+
+
 RESAMPLERS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "systematic": systematic_resample,
     "stratified": stratified_resample,
-    "residual": residual_resample,
+    "residual": _residual_resample,
     "multinomial": multinomial_resample,
 }
 
@@ -178,8 +191,7 @@ def resample(weights, method: str = "systematic", rng=None) -> np.ndarray:
     if total < 1.0:
         w[-1] += (1.0 - total) + 2.0 * np.finfo(float).eps
     rng = np.random.default_rng(rng)
-    with _global_rng_seeded_from(rng), np.errstate(invalid="ignore", divide="ignore"):
-        # residual_resample divides 0/0 when every N·w_i is an integer; it then draws no residuals.
+    with _global_rng_seeded_from(rng):
         idx = RESAMPLERS[method](w)
     return np.asarray(idx, dtype=np.intp)
 

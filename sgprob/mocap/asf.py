@@ -332,9 +332,9 @@ def read_amc(path, skeleton: Skeleton, fps: float = 120.0) -> Motion:
         cols[skeleton.names[c.joint]].append(ci)
     needed = {n for n, v in cols.items() if v}
     angle_unit = skeleton.angle_unit
-    factors = None
     rows: list[np.ndarray] = []
-    current = None
+    row_lines: list[np.ndarray] = []  # source line of every value, for messages
+    current = cur_lines = None
     seen: set[str] = set()
     frame_no = frame_line = None
 
@@ -346,6 +346,7 @@ def read_amc(path, skeleton: Skeleton, fps: float = 120.0) -> Motion:
                 path=path, line=ln,
             )
         rows.append(current)
+        row_lines.append(cur_lines)
 
     for ln, raw in enumerate(lines, 1):
         s = raw.strip()
@@ -369,12 +370,9 @@ def read_amc(path, skeleton: Skeleton, fps: float = 120.0) -> Motion:
                 close_frame(ln)
                 if n != frame_no + 1:
                     raise FormatError(f"frame number {n} follows frame {frame_no}", path=path, line=ln)
-            elif factors is None:
-                factors = np.array(
-                    [angle_unit if c.is_rotation else skeleton.length_unit for c in skeleton.channels]
-                )
             frame_no, frame_line = n, ln
             current = np.zeros(C)
+            cur_lines = np.zeros(C, dtype=np.int64)
             seen = set()
             continue
         if current is None:
@@ -386,9 +384,25 @@ def read_amc(path, skeleton: Skeleton, fps: float = 120.0) -> Motion:
             raise FormatError(f"bone {name!r} given twice in frame {frame_no}", path=path, line=ln)
         seen.add(name)
         idx = cols[name]
-        vals = numbers(toks[1:], path, ln, f"bone {name!r}", len(idx))
-        current[idx] = np.asarray(vals) * factors[idx]
+        if len(toks) - 1 != len(idx):
+            raise FormatError(f"bone {name!r}: expected {len(idx)} values, got {len(toks) - 1}", path=path, line=ln)
+        try:
+            current[idx] = [float(t) for t in toks[1:]]
+        except ValueError:
+            numbers(toks[1:], path, ln, f"bone {name!r}")  # raises, naming the bad token
+        cur_lines[idx] = ln
     if current is None:
         raise FormatError("no frames", path=path, line=len(lines))
     close_frame(len(lines))
-    return Motion(skeleton, np.array(rows).reshape(len(rows), C), fps, source=str(path))
+    values = np.array(rows).reshape(len(rows), C)
+    factors = np.array([angle_unit if c.is_rotation else skeleton.length_unit for c in skeleton.channels])
+    with np.errstate(over="ignore"):
+        channels = values * factors
+    bad = np.argwhere(~np.isfinite(channels))
+    if bad.size:
+        t, c = bad[0]
+        what = "expected a finite number" if not np.isfinite(values[t, c]) else "value overflows after unit conversion"
+        raise FormatError(
+            f"bone {skeleton.names[skeleton.channels[c].joint]!r}: {what}", path=path, line=int(row_lines[t][c])
+        )
+    return Motion(skeleton, channels, fps, source=str(path))

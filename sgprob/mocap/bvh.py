@@ -185,7 +185,7 @@ def _parse_motion(lines, motion_line, n_channels, path):
     if not m:
         raise FormatError(f"expected 'Frame Time: seconds', got {tl[:40]!r}", path=path, line=tln)
     dt = number(m.group(1), path, tln, "Frame Time")
-    if dt <= 0:
+    if not dt > 0 or not np.isfinite(1.0 / dt):
         raise FormatError(f"Frame Time must be positive, got {dt}", path=path, line=tln)
     data = body[2:]
     if len(data) != n_frames:

@@ -90,7 +90,11 @@ def read_gpmat_mat(path, skeleton: Skeleton, trial=None, fps: float = GPMAT_FPS)
     factors = np.array([skeleton.angle_unit if c.is_rotation else skeleton.length_unit for c in skeleton.channels])
 
     def make(block, name):
-        return Motion(skeleton, block * factors, fps, source=f"{p}#{name}")
+        with np.errstate(over="ignore"):
+            channels = block * factors
+        if not np.all(np.isfinite(channels)):
+            raise FormatError("values overflow after unit conversion", path=p, field="Y")
+        return Motion(skeleton, channels, fps, source=f"{p}#{name}")
 
     if trial is None:
         return [make(b, n) for b, n in zip(train, train_names)]

@@ -65,6 +65,13 @@ class Motion:
             raise InputError(f"frames({start}, {stop}, {step}) selects no frame of {self.n_frames}")
         return Motion(self.skeleton, ch, self.fps / step_, self.source)
 
+    def with_skeleton(self, skeleton: Skeleton) -> "Motion":
+        """The same channel values on another skeleton with identical channels (e.g.
+        ``skeleton.scaled(f)``: longer bones, same root trajectory)."""
+        if not isinstance(skeleton, Skeleton) or skeleton.channel_names != self.skeleton.channel_names:
+            raise InputError("with_skeleton needs a skeleton with the same channels")
+        return Motion(skeleton, self.channels, self.fps, self.source)
+
     def __repr__(self) -> str:
         return f"Motion({self.n_frames} frames at {self.fps:g} fps, {self.skeleton!r}, source={self.source!r})"
 

@@ -46,11 +46,25 @@ class Channel:
         return axis_index(self.kind[1])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis (broadcasting); faster than np.cross for small stacks."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+def _matmul33(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Products of frames-last 3x3 stacks: ``(…, 3, 3, T) x (…, 3, 3, T)``."""
+    return (
+        A[..., :, 0, None, :] * B[..., None, 0, :, :]
+        + A[..., :, 1, None, :] * B[..., None, 1, :, :]
+        + A[..., :, 2, None, :] * B[..., None, 2, :, :]
+    )
+
+
+def _matvec3(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(…, 3, 3, T) x (…, 3, T|1) -> (…, 3, T)``."""
+    return A[..., :, 0, :] * v[..., None, 0, :] + A[..., :, 1, :] * v[..., None, 1, :] + A[..., :, 2, :] * v[..., None, 2, :]
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over axis −2 of frames-last vectors ``(…, 3, T)``."""
+    a0, a1, a2 = a[..., 0, :], a[..., 1, :], a[..., 2, :]
+    b0, b1, b2 = b[..., 0, :], b[..., 1, :], b[..., 2, :]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-2)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -191,7 +205,7 @@ class Skeleton:
         # An elementary rotation is R_a(θ) = P_a + cosθ·Q_a + sinθ·K_a (P = e eᵀ, Q = I − P,
         # K = [e]x), so C·M·Cᵀ with M a product of three of them (padded with identities) is linear
         # in the 27 monomials b1[m1]·b2[m2]·b3[m3] of b_k = (1, cos θ_k, sin θ_k). Precompute the
-        # coefficient matrices once; forward() then needs one batched matmul for all local
+        # coefficient matrices once; forward() then needs a few batched matmuls for all local
         # rotations, and the parent-frame axis of slot k (C·R_1…R_{k−1}·e_{a_k}) likewise.
         eye = np.eye(3)
         factor = {None: (eye, np.zeros((3, 3)), np.zeros((3, 3)))}
@@ -199,31 +213,44 @@ class Skeleton:
             e = eye[a]
             K = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
             factor[a] = (np.outer(e, e), eye - np.outer(e, e), K)
-        self._slot_channel = np.full((J, 3), len(chans), dtype=np.int64)  # C = padding (angle 0)
+        slot_channel = np.zeros((J, 3), dtype=np.int64)  # only the first len(order) slots are used
         basis = np.zeros((J, 27, 9))
         axis_basis = np.zeros((J, 27, 9))
         for j in range(J):
             axes = [axis_index(a) for a in self._rotation_order[j]]
             for k, a in enumerate(self._rotation_order[j]):
-                self._slot_channel[j, k] = kind_to_ci[j]["r" + a]
+                slot_channel[j, k] = kind_to_ci[j]["r" + a]
             padded = axes + [None] * (3 - len(axes))
-            F = [factor[a] for a in padded]
+            F0, F1, F2 = (np.array(factor[a]) for a in padded)  # (3 terms, 3, 3) each
             Cj = pre[j] if axes else eye
-            for m1 in range(3):
-                for m2 in range(3):
-                    for m3 in range(3):
-                        m = 9 * m1 + 3 * m2 + m3
-                        basis[j, m] = (Cj @ F[0][m1] @ F[1][m2] @ F[2][m3] @ Cj.T).ravel()
+            prod = F0[:, None, None] @ F1[None, :, None] @ F2[None, None, :]  # (3, 3, 3, 3, 3)
+            basis[j] = (Cj @ prod @ Cj.T).reshape(27, 9)
+            # Slot k's axis only involves monomials of the slots before it (the rest index 0).
             for k, a in enumerate(axes):
-                # Slot k's axis only involves monomials of the slots before it (the rest index 0).
-                for m1 in range(3 if k >= 1 else 1):
-                    for m2 in range(3 if k >= 2 else 1):
-                        m = 9 * m1 + 3 * m2
-                        inner = F[0][m1] if k >= 1 else eye
-                        inner = inner @ F[1][m2] if k >= 2 else inner
-                        axis_basis[j, m, 3 * k : 3 * k + 3] = Cj @ inner @ eye[a]
-        self._basis = basis
-        self._axis_basis = axis_basis
+                if k == 0:
+                    axis_basis[j, 0, 0:3] = Cj @ eye[a]
+                elif k == 1:
+                    axis_basis[j, [0, 9, 18], 3:6] = (Cj @ F0)[:, :, a]
+                else:
+                    ax = (Cj @ F0[:, None] @ F1[None, :])[..., a]  # (3, 3, 3)
+                    axis_basis[j, [9 * m1 + 3 * m2 for m1 in range(3) for m2 in range(3)], 6:9] = ax.reshape(9, 3)
+        # Joints grouped by their number r of rotation slots, keeping only the 3**r monomials
+        # that can be non-zero (padded slots contribute their constant term only); coefficient
+        # matrices transposed for frames-last products (n, 9, 3**r) @ monomials (n, 3**r, T).
+        n_slots = np.array([len(o) for o in self._rotation_order])
+        self._no_rot = np.flatnonzero(n_slots == 0)
+        self._slot_groups = []
+        for r in (1, 2, 3):
+            jj = np.flatnonzero(n_slots == r)
+            if jj.size == 0:
+                continue
+            sel = [9 * m1 + 3 * m2 + m3 for m1 in range(3) for m2 in range(3 if r >= 2 else 1)
+                   for m3 in range(3 if r >= 3 else 1)]
+            self._slot_groups.append((
+                r, jj, slot_channel[jj, :r],
+                np.ascontiguousarray(basis[jj][:, sel].transpose(0, 2, 1)),
+                np.ascontiguousarray(axis_basis[jj][:, sel].transpose(0, 2, 1)),
+            ))
         self._chan_slot = np.zeros(len(chans), dtype=np.int64)
         for j in range(J):
             for k, a in enumerate(self._rotation_order[j]):
@@ -248,9 +275,9 @@ class Skeleton:
         cj = np.array([c.joint for c in chans], dtype=np.int64)
         self._chan_joint = cj
         self._is_rot = np.array([c.is_rotation for c in chans], dtype=bool)
-        self._chan_parent = np.maximum(parents[cj], 0) if len(chans) else cj
+        self._chan_parent = np.maximum(parents[cj], 0)
         self._chan_at_root = cj == 0
-        self._pivot = np.where(own[cj] & (cj != 0), np.maximum(parents[cj], 0), cj) if len(chans) else cj
+        self._pivot = np.where(own[cj] & (cj != 0), np.maximum(parents[cj], 0), cj)
         members = [[j] for j in range(J)]
         for j in range(J - 1, 0, -1):
             members[parents[j]].extend(members[j])
@@ -315,7 +342,10 @@ class Skeleton:
 
     # ------------------------------------------------------------------ kinematics
     def _as_channels(self, channels) -> tuple[np.ndarray, bool]:
-        ch = np.asarray(channels, dtype=float)
+        try:
+            ch = np.asarray(channels, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("channels must be a numeric array") from None
         single = ch.ndim == 1
         if single:
             ch = ch[None]
@@ -326,48 +356,54 @@ class Skeleton:
         return ch, single
 
     def _kinematics(self, ch: np.ndarray, want_axes: bool):
-        """Joint-major kinematics: positions (J,T,3), world rotations (J,T,3,3) and, with
-        ``want_axes``, the world axis of every rotation channel (C,T,3) (rows of translation
+        """Frames-last kinematics: positions (J,3,T), world rotations (J,3,3,T) and, with
+        ``want_axes``, the world axis of every rotation channel (C,3,T) (rows of translation
         channels are meaningless).
 
-        Vectorised over frames and joints: all local rotations ``C M Cᵀ`` come from one batched
-        matmul of trigonometric monomials with precomputed coefficients, then they are composed
-        down the tree one depth level at a time. Joint-major arrays keep the per-level gathers
-        contiguous.
+        Vectorised over frames and joints: all local rotations ``C M Cᵀ`` come from batched
+        matmuls of trigonometric monomials with precomputed coefficients, then they are composed
+        down the tree one depth level at a time. Frames are the innermost axis so that every
+        elementwise 3x3 product runs over long contiguous rows.
         """
         T, J = ch.shape[0], self.n_joints
-        ang = np.concatenate([ch, np.zeros((T, 1))], axis=1).T[self._slot_channel]  # (J, slot, T)
-        b = np.empty((J, 3, T, 3))
-        b[..., 0] = 1.0
-        b[..., 1] = np.cos(ang)
-        b[..., 2] = np.sin(ang)
-        m12 = b[:, 0, :, :, None] * b[:, 1, :, None, :]
-        mono = (m12[..., None] * b[:, 2, :, None, None, :]).reshape(J, T, 27)
-        local = (mono @ self._basis).reshape(J, T, 3, 3)
+        chT = np.ascontiguousarray(ch.T)
+        local = np.empty((J, 3, 3, T))
+        local[self._no_rot] = np.eye(3)[:, :, None]
+        slot_axes = np.empty((J, 3, 3, T)) if want_axes else None
+        for r, jj, sc, basis_t, axis_basis_t in self._slot_groups:
+            ang = chT[sc]  # (n, r, T)
+            b = np.empty((len(jj), r, 3, T))
+            b[:, :, 0] = 1.0
+            b[:, :, 1] = np.cos(ang)
+            b[:, :, 2] = np.sin(ang)
+            mono = b[:, 0]
+            for k in range(1, r):
+                mono = (mono[:, :, None, :] * b[:, k, None, :, :]).reshape(len(jj), -1, T)
+            local[jj] = (basis_t @ mono).reshape(-1, 3, 3, T)
+            if want_axes:
+                slot_axes[jj] = (axis_basis_t @ mono).reshape(-1, 3, 3, T)
 
-        rot = np.empty((J, T, 3, 3))
+        rot = np.empty((J, 3, 3, T))
         rot[0] = local[0]
         for idx, par in self._levels:
-            rot[idx] = rot[par] @ local[idx]
+            rot[idx] = _matmul33(rot[par], local[idx])
 
         if self._trans_c.size:
-            v = np.broadcast_to(self._offsets[:, None, :], (J, T, 3)).copy()
-            v[self._trans_j, :, self._trans_a] += ch[:, self._trans_c].T
-            step = (rot[self._frame_of] @ v[..., None])[..., 0]
-            step[0] = v[0]
+            v = np.repeat(self._offsets[:, :, None], T, axis=2)
+            v[self._trans_j, self._trans_a] += ch[:, self._trans_c].T
         else:
-            step = (rot[self._frame_of] @ self._offsets[:, None, :, None])[..., 0]
-            step[0] = self._offsets[0]
-        pos = np.empty((J, T, 3))
+            v = self._offsets[:, :, None]
+        step = _matvec3(rot[self._frame_of], v)
+        step[0] = v[0]
+        pos = np.empty((J, 3, T))
         pos[0] = step[0]
         for idx, par in self._levels:
             pos[idx] = pos[par] + step[idx]
 
         axes = None
         if want_axes:
-            slot_axes = (mono @ self._axis_basis).reshape(J, T, 3, 3)
-            u = slot_axes[self._chan_joint, :, self._chan_slot]  # (C, T, 3), in the parent frame
-            axes = (rot[self._chan_parent] @ u[..., None])[..., 0]
+            u = slot_axes[self._chan_joint, self._chan_slot]  # (C, 3, T), in the parent frame
+            axes = _matvec3(rot[self._chan_parent], u)
             axes[self._chan_at_root] = u[self._chan_at_root]
         return pos, rot, axes
 
@@ -380,9 +416,9 @@ class Skeleton:
         """
         ch, single = self._as_channels(channels)
         pos, rot, _ = self._kinematics(ch, want_axes=False)
-        pos = np.ascontiguousarray(pos.transpose(1, 0, 2))
+        pos = np.ascontiguousarray(pos.transpose(2, 0, 1))
         if rotations:
-            rot = np.ascontiguousarray(rot.transpose(1, 0, 2, 3))
+            rot = np.ascontiguousarray(rot.transpose(3, 0, 1, 2))
             return (pos[0], rot[0]) if single else (pos, rot)
         return pos[0] if single else pos
 
@@ -401,26 +437,25 @@ class Skeleton:
         T, J, C = ch.shape[0], self.n_joints, self.n_channels
         rotc = self._is_rot
         # q: the part independent of p_j, such that dp_j/dθ_c = w_c × p_j − q_c.
-        q = np.empty((C, T, 3))
-        q[rotc] = _cross(w[rotc], pos[self._pivot[rotc]])
+        q = np.empty((C, 3, T))
+        q[rotc] = _cross3(w[rotc], pos[self._pivot[rotc]])
         if self._trans_c.size:
             tc, tj, ta = self._trans_c, self._trans_j, self._trans_a
-            col = rot[self._frame_of[tj], :, :, ta]  # (n, T, 3): the frame's axis column
-            col[tj == 0] = np.eye(3)[ta[tj == 0]][:, None, :]
+            col = rot[self._frame_of[tj], :, ta]  # (n, 3, T): the frame's axis column
+            col[tj == 0] = np.eye(3)[ta[tj == 0]][:, :, None]
             q[tc] = -col
-            w = w.copy()
             w[tc] = 0.0
-        # Skew matrices [w]x stacked as (T, 3C, 3): one batched matmul gives every w_c × p_j.
-        wt = w.transpose(1, 0, 2)
-        W = np.zeros((T, C, 3, 3))
-        W[:, :, 0, 1], W[:, :, 0, 2] = -wt[..., 2], wt[..., 1]
-        W[:, :, 1, 0], W[:, :, 1, 2] = wt[..., 2], -wt[..., 0]
-        W[:, :, 2, 0], W[:, :, 2, 1] = -wt[..., 1], wt[..., 0]
-        wp = (W.reshape(T, 3 * C, 3) @ pos.transpose(1, 2, 0)).reshape(T, C, 3, J)
-        jac = np.empty((T, J, 3, C))
-        np.subtract(wp.transpose(0, 3, 2, 1), q.transpose(1, 2, 0)[:, None], out=jac)
+        # X[t, b, a, c] = [w_c]x[a, b], so that (positions (T, J, 3) @ X (T, 3, 3C)) lays out every
+        # w_c × p_j directly as (T, J, 3, C).
+        wt = w.transpose(2, 1, 0)  # (T, 3, C)
+        X = np.zeros((T, 3, 3, C))
+        X[:, 1, 0], X[:, 2, 0] = -wt[:, 2], wt[:, 1]
+        X[:, 0, 1], X[:, 2, 1] = wt[:, 2], -wt[:, 0]
+        X[:, 0, 2], X[:, 1, 2] = -wt[:, 1], wt[:, 0]
+        pos = np.ascontiguousarray(pos.transpose(2, 0, 1))
+        jac = (pos @ X.reshape(T, 3, 3 * C)).reshape(T, J, 3, C)
+        jac -= q.transpose(2, 1, 0)[:, None]
         jac *= self._mask[None, :, None, :]
-        pos = np.ascontiguousarray(pos.transpose(1, 0, 2))
         if single:
             return pos[0], jac[0]
         return pos, jac

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from sgprob.errors import InputError
 
@@ -195,8 +196,9 @@ class LatentPrior:
             L, gx, _ = self._nll_grad(flat.reshape(shape), y2)
             return L.sum(), gx.ravel()
 
-        res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B",
-                       options={"maxiter": maxiter, "gtol": 1e-6 * len(x0)})
+        with threadpool_limits(limits=1, user_api="blas"):
+            res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B",
+                           options={"maxiter": maxiter, "gtol": 1e-6 * len(x0)})
         return res.x.reshape(shape)
 
     def sample_latent(self, n: int, rng=None):

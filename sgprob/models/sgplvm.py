@@ -32,6 +32,7 @@ import warnings
 import numpy as np
 from scipy.linalg import cho_solve
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from sgprob.errors import InputError
 from sgprob.models.base import LatentPrior, as_generator, check_training_poses
@@ -40,6 +41,8 @@ from sgprob.models.base import LatentPrior, as_generator, check_training_poses
 DEFAULT_SCALE_FLOOR = np.deg2rad(2.0)
 #: default floor on the noise variance 1/beta (relative to alpha = 1)
 DEFAULT_NOISE_FLOOR = 1e-3
+#: default minimum RMS distance (radians) between poses fitted jointly - 1 degree
+DEFAULT_SEPARATION = np.deg2rad(1.0)
 
 
 def stable_cholesky(K, what="kernel matrix"):
@@ -109,6 +112,21 @@ def neg_log_posterior(log_beta, log_gamma, u, X, Yc, scale_floor, grad=True):
     return val, g_lb, g_lg, g_u, g_X
 
 
+def distinct_poses(Y, min_separation):
+    """Indices of the poses kept when near-duplicates are dropped, in order.
+
+    A pose is kept if its RMS distance (radians, over dimensions) to every pose kept before it
+    exceeds ``min_separation``; the first pose is always kept.
+    """
+    D = Y.shape[1]
+    kept = [0]
+    for i in range(1, len(Y)):
+        d = np.sqrt(((Y[kept] - Y[i]) ** 2).sum(1).min() / D)
+        if d > min_separation:
+            kept.append(i)
+    return np.array(kept)
+
+
 def greedy_active_set(X, gamma, beta, M, first=None):
     """Indices (M,) chosen greedily by highest predictive variance (pivoted Cholesky of K).
 
@@ -132,11 +150,11 @@ def greedy_active_set(X, gamma, beta, M, first=None):
 
 
 def default_active_size(N: int) -> int:
-    """Default number of active points: ``min(N, max(10, round(2 sqrt(N))))``.
+    """Default number of active points: ``min(N, ceil(12 + sqrt(N)))``.
 
-    Gives 12 of 35 and 24 of 139 (the paper keeps 19 of 35 golf and 24 of 139 walk poses).
+    Gives 18 of 35 and 24 of 139 (the paper keeps 19 of 35 golf and 24 of 139 walk poses).
     """
-    return int(min(N, max(10, round(2.0 * np.sqrt(N)))))
+    return int(min(N, np.ceil(12.0 + np.sqrt(N))))
 
 
 class SGPLVM(LatentPrior):
@@ -156,8 +174,8 @@ class SGPLVM(LatentPrior):
 
     # -- learning ------------------------------------------------------------------------
     def fit(self, Y, latent_dim: int = 2, active_set: int | None = None, rng=None, *,
-            schedule: str = "ivm", scale_floor: float = DEFAULT_SCALE_FLOOR,
-            noise_floor: float = DEFAULT_NOISE_FLOOR, n_outer: int = 4, maxiter: int = 300,
+            schedule: str = "joint", scale_floor: float = DEFAULT_SCALE_FLOOR,
+            noise_floor: float = DEFAULT_NOISE_FLOOR, min_separation: float = DEFAULT_SEPARATION, n_outer: int = 4, maxiter: int = 300,
             min_std: float = 1e-6):
         """Learn the prior from poses ``Y (N,D)`` (radians).
 
@@ -167,12 +185,22 @@ class SGPLVM(LatentPrior):
         iterations. ``maxiter``: L-BFGS iterations per parameter fit. ``rng`` is accepted for
         the common interface; the fit is deterministic (PCA initialisation, greedy selection).
         Columns with standard deviation <= ``min_std`` are dropped from the fit with a warning.
+        ``min_separation`` (radians, 'joint' schedule): poses closer than this RMS distance to an
+        earlier pose are left out of the joint fit and get their latents from eq. (5) afterwards.
         """
+        # Small dense problems: multi-threaded BLAS only adds contention (measured 13x slower
+        # on 2 busy cores), so the whole fit runs single-threaded.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._fit(Y, latent_dim, active_set, rng, schedule, scale_floor, noise_floor,
+                             min_separation, n_outer, maxiter, min_std)
+
+    def _fit(self, Y, latent_dim, active_set, rng, schedule, scale_floor, noise_floor,
+             min_separation, n_outer, maxiter, min_std):
         as_generator(rng)
         Y, keep = check_training_poses(Y, latent_dim, min_std)
         N, D = Y.shape
-        if schedule not in ("ivm", "naive"):
-            raise InputError(f"schedule must be 'ivm' or 'naive', got {schedule!r}")
+        if schedule not in ("joint", "ivm"):
+            raise InputError(f"schedule must be 'joint' or 'ivm', got {schedule!r}")
         M = default_active_size(N) if active_set is None else active_set
         if not isinstance(M, (int, np.integer)) or M < 2:
             raise InputError(f"active_set must be an integer >= 2, got {active_set!r}")
@@ -183,7 +211,7 @@ class SGPLVM(LatentPrior):
         if not keep.all():
             warnings.warn(f"dropping {int((~keep).sum())} constant pose column(s) "
                           f"{np.nonzero(~keep)[0].tolist()} from the fit", RuntimeWarning,
-                          stacklevel=2)
+                          stacklevel=3)
         q = int(latent_dim)
         self.mean = Y.mean(0)
         Yc = (Y - self.mean)[:, keep]
@@ -220,12 +248,19 @@ class SGPLVM(LatentPrior):
             return p[0], p[1], p[2:2 + n_u], X, res.fun * m
 
         n_lbfgs = 0
-        if schedule == "naive":
-            everyone = np.arange(N)
-            log_beta, log_gamma, u, X, obj = fit_params(everyone, log_beta, log_gamma, u, X)
+        if schedule == "joint":
+            fitted = distinct_poses(Y, min_separation)
+            log_beta, log_gamma, u, X, obj = fit_params(fitted, log_beta, log_gamma, u, X)
             n_lbfgs += 1
-            active = greedy_active_set(X, np.exp(log_gamma), np.exp(log_beta), M)
+            M = min(M, len(fitted))
+            active = fitted[greedy_active_set(X[fitted], np.exp(log_gamma), np.exp(log_beta), M)]
             self._set_state(X, Y, Yc, keep, active, log_beta, log_gamma, u, scale_floor)
+            rest = np.setdiff1d(np.arange(N), fitted)
+            if len(rest):
+                # near-duplicates start at the latent of the closest fitted pose
+                d2 = (((Y[rest, None, :] - Y[None, fitted, :]) * self.W) ** 2).sum(-1)
+                X = X.copy()
+                X[rest] = self._minimise_latents(X[fitted[d2.argmin(1)]], Y[rest], maxiter)
         else:
             for _ in range(n_outer):
                 active = greedy_active_set(X, np.exp(log_gamma), np.exp(log_beta), M)
@@ -236,7 +271,7 @@ class SGPLVM(LatentPrior):
                 if len(inactive):
                     X = X.copy()
                     X[inactive] = self._minimise_latents(X[inactive], Y[inactive], maxiter)
-            self._set_state(X, Y, Yc, keep, active, log_beta, log_gamma, u, scale_floor)
+        self._set_state(X, Y, Yc, keep, active, log_beta, log_gamma, u, scale_floor)
         self.objective = float(obj)
         self.info = dict(schedule=schedule, active_size=int(M), scale_floor=float(scale_floor),
                          noise_floor=float(noise_floor), n_outer=int(n_outer),

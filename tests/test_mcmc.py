@@ -1,0 +1,238 @@
+"""Ensemble MCMC backend: correctness on targets with known answers, calibration (SBC), RNG hygiene."""
+
+from functools import partial
+
+import emcee
+import numpy as np
+import pytest
+from scipy import stats
+
+from sgprob.errors import InputError
+from sgprob.inference import mcmc
+from sgprob.logdensity import GaussianLogDensity, ParameterLayout
+
+
+def correlated_gaussian(n, seed, cond=1e3):
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    cov = q @ np.diag(np.logspace(-1, np.log10(cond) - 1, n)) @ q.T
+    return GaussianLogDensity(rng.standard_normal(n) * 3, cov)
+
+
+@pytest.fixture(scope="module")
+def gauss6_result():
+    target = correlated_gaussian(6, seed=11)
+    state = mcmc.init(target, target.mean, scale=1e-3, rng=1)
+    return target, mcmc.run(state, target, min_steps=300, max_steps=20_000)
+
+
+def test_gaussian_mean_within_monte_carlo_error(gauss6_result):
+    target, res = gauss6_result
+    assert res.converged
+    assert res.n_steps >= 50 * res.tau.max()
+    z = (res.mean() - target.mean) / res.mcse()
+    assert np.abs(z).max() < 4.0, z
+
+
+def test_gaussian_covariance_within_monte_carlo_error(gauss6_result):
+    target, res = gauss6_result
+    c = target.cov
+    sample_cov = np.cov(res.samples.T)
+    # Standard error of a covariance estimate from ESS independent draws of a Gaussian:
+    # sqrt((C_ii C_jj + C_ij²) / ESS); second moments mix more slowly than means, hence ESS / 2.
+    ess = res.ess.min() / 2
+    se = np.sqrt((np.outer(np.diag(c), np.diag(c)) + c**2) / ess)
+    assert np.abs((sample_cov - c) / se).max() < 5.0
+
+
+def test_result_bookkeeping(gauss6_result):
+    _, res = gauss6_result
+    w = res.state.n_walkers
+    assert w == 32 and res.chain.shape[0] == w
+    assert res.samples.shape == (w * res.chain.shape[1], 6)
+    assert res.log_prob.shape == (res.samples.shape[0],)
+    assert res.burn_in >= 2 * res.tau.max() - 1
+    assert res.thin >= 1 and res.chain.shape[1] == len(range(res.burn_in + res.thin - 1, res.n_steps, res.thin))
+    np.testing.assert_allclose(res.ess, w * (res.n_steps - res.burn_in) / res.tau)
+    assert np.all((res.acceptance_fraction > 0.05) & (res.acceptance_fraction < 0.9))
+    q = res.quantiles()
+    assert q.shape == (2, 6) and np.all(q[0] < q[1])
+
+
+def test_integrated_time_equals_emcees_estimator():
+    rng = np.random.default_rng(0)
+    x = np.cumsum(rng.standard_normal((700, 8, 3)), axis=0) * 0.1 + rng.standard_normal((700, 8, 3))
+    np.testing.assert_allclose(mcmc.integrated_time(x), emcee.autocorr.integrated_time(x, tol=0), rtol=1e-10)
+    # An AR(1) chain with coefficient a has τ = (1 + a) / (1 − a) = 9 for a = 0.8.
+    a, y = 0.8, np.zeros((20_000, 16, 1))
+    eps = rng.standard_normal(y.shape)
+    for t in range(1, len(y)):
+        y[t] = a * y[t - 1] + eps[t]
+    assert mcmc.integrated_time(y)[0] == pytest.approx(9.0, rel=0.1)
+
+
+def test_runs_are_reproducible_and_leave_the_global_rng_alone():
+    target = correlated_gaussian(3, seed=2)
+    np.random.seed(7)
+    before = np.random.get_state()
+    a = mcmc.sample(target, target.mean, rng=5, min_steps=200, max_steps=400)
+    after = np.random.get_state()
+    assert before[0] == after[0] and np.array_equal(before[1], after[1]) and before[2:] == after[2:]
+    b = mcmc.sample(target, target.mean, rng=5, min_steps=200, max_steps=400)
+    np.testing.assert_array_equal(a.samples, b.samples)
+    c = mcmc.sample(target, target.mean, rng=6, min_steps=200, max_steps=400)
+    assert not np.array_equal(a.samples, c.samples)
+    # Re-seeding at run() overrides the state's RNG, reproducibly.
+    st = mcmc.init(target, target.mean, rng=0)
+    r1 = mcmc.run(st, target, min_steps=100, max_steps=100, rng=9)
+    r2 = mcmc.run(st, target, min_steps=100, max_steps=100, rng=9)
+    np.testing.assert_array_equal(r1.samples, r2.samples)
+
+
+class _SerialPool:
+    map = staticmethod(lambda f, xs: list(map(f, xs)))
+
+
+def test_pool_path_gives_the_same_chain_as_the_vectorised_one():
+    target = correlated_gaussian(2, seed=3)
+    st = mcmc.init(target, target.mean, rng=4)
+    a = mcmc.run(st, target, min_steps=150, max_steps=150)
+    b = mcmc.run(st, target, min_steps=150, max_steps=150, pool=_SerialPool())
+    np.testing.assert_allclose(a.samples, b.samples, rtol=1e-12)
+    assert not a.converged and a.burn_in <= 75
+
+
+def test_step_continues_the_chain_and_custom_moves_work():
+    target = correlated_gaussian(2, seed=4)
+    st = mcmc.init(target, target.mean, rng=1)
+    st2, chain, lp = mcmc.step(st, target, n_steps=30, moves=emcee.moves.StretchMove())
+    assert chain.shape == (30, st.n_walkers, 2) and lp.shape == (30, st.n_walkers)
+    np.testing.assert_array_equal(st2.coords, chain[-1])
+    np.testing.assert_allclose(st2.log_prob, target.logp_batch(st2.coords))
+    st3, chain2, _ = mcmc.step(st2, target, n_steps=5)
+    assert not np.array_equal(chain2[0], chain[-1])
+
+
+class _HalfLine:
+    """N(0, 1) restricted to θ_0 > 0: -inf on half of a ball around 0."""
+
+    dim = 2
+
+    def logp_batch(self, th):
+        th = np.asarray(th, float)
+        return np.where(th[:, 0] > 0, -0.5 * np.sum(th**2, axis=1), -np.inf)
+
+    def logp(self, th):
+        return float(self.logp_batch(np.asarray(th)[None])[0])
+
+
+def test_init_redraws_walkers_outside_the_support_and_validates():
+    st = mcmc.init(_HalfLine(), np.zeros(2), scale=0.1, rng=0)
+    assert np.all(np.isfinite(st.log_prob)) and np.all(st.coords[:, 0] > 0)
+    with pytest.raises(InputError, match="support"):
+        mcmc.init(_HalfLine(), np.array([-5.0, 0.0]), scale=0.1, rng=0, max_tries=3)
+    target = correlated_gaussian(3, seed=0)
+    with pytest.raises(InputError, match="n_walkers"):
+        mcmc.init(target, target.mean, n_walkers=4)
+    with pytest.raises(InputError, match="center"):
+        mcmc.init(target, np.zeros(2))
+    with pytest.raises(InputError, match="scale"):
+        mcmc.init(target, target.mean, scale=-1.0)
+    assert mcmc.init(target, target.mean, n_walkers=7).n_walkers == 8
+    st = mcmc.init(target, target.mean, rng=0)
+    with pytest.raises(InputError, match="min_steps"):
+        mcmc.run(st, target, min_steps=10, max_steps=5)
+    with pytest.raises(InputError, match="dimension"):
+        mcmc.run(st, correlated_gaussian(2, seed=0))
+
+
+def test_to_inference_data(gauss6_result):
+    az = pytest.importorskip("arviz")
+    _, res = gauss6_result
+    idata = mcmc.to_inference_data(res, ParameterLayout([("G", 4), ("x", 2)]))
+    assert isinstance(idata, az.InferenceData)
+    post = idata.posterior
+    assert post["G"].shape == (res.chain.shape[0], res.chain.shape[1], 4)
+    np.testing.assert_array_equal(post["x"].values, res.chain[..., 4:])
+    idata = mcmc.to_inference_data(res, [f"p{i}" for i in range(6)])
+    np.testing.assert_array_equal(idata.posterior["p3"].values, res.chain[..., 3])
+    np.testing.assert_array_equal(idata.sample_stats["lp"].values, res.chain_log_prob)
+    with pytest.raises(InputError):
+        mcmc.to_inference_data(res, ["a", "b"])
+
+
+def _noisy_square(item, rng):
+    return item**2 + rng.standard_normal()
+
+
+def test_map_frames_is_deterministic_whatever_the_number_of_jobs():
+    serial = mcmc.map_frames(_noisy_square, range(5), n_jobs=1, seed=3)
+    parallel = mcmc.map_frames(_noisy_square, range(5), n_jobs=2, seed=3)
+    assert serial == parallel
+    assert serial != mcmc.map_frames(_noisy_square, range(5), n_jobs=1, seed=4)
+
+
+# --------------------------------------------------------------------------- simulation-based calibration
+# θ ~ N(μ0, Σ0) in 2-D, y_1..m | θ ~ N(θ, Σ). The backend samples the unnormalised posterior
+# prior × likelihood, started at its MAP point as the tracker would; truths must look like posterior draws.
+SBC_MU0 = np.array([0.5, -1.0])
+SBC_S0 = np.array([[1.0, 0.6], [0.6, 2.0]])
+SBC_S = np.array([[1.5, -0.4], [-0.4, 1.0]])
+SBC_M = 3
+SBC_DRAWS = 19  # posterior draws per replication for the rank statistic (ranks 0..19)
+
+
+class ConjugatePosterior:
+    def __init__(self, ys):
+        self.dim = 2
+        self.prior = GaussianLogDensity(SBC_MU0, SBC_S0)
+        self.lik_prec = np.linalg.inv(SBC_S)
+        self.ys = ys
+        prec = np.linalg.inv(SBC_S0) + len(ys) * self.lik_prec
+        self.map_point = np.linalg.solve(prec, np.linalg.inv(SBC_S0) @ SBC_MU0 + self.lik_prec @ ys.sum(0))
+
+    def logp_batch(self, th):
+        d = self.ys[None, :, :] - th[:, None, :]
+        return self.prior.logp_batch(th) - 0.5 * np.einsum("bmi,ij,bmj->b", d, self.lik_prec, d)
+
+    def logp(self, th):
+        return float(self.logp_batch(np.asarray(th, float)[None])[0])
+
+
+def sbc_replication(_, rng, tau_factor=20.0, tau_rtol=0.2, min_steps=100, max_steps=5000):
+    """One SBC replication: returns (inside the 90 % interval (2,) bool, rank of the truth (2,) int).
+
+    A looser stopping rule than the default (20 τ, τ stable to 20 %) keeps 200 replications within CI time
+    (~125 steps each instead of ~1500); benchmarks/bench_samplers.py runs the default rule.
+    """
+    truth = rng.multivariate_normal(SBC_MU0, SBC_S0)
+    ys = rng.multivariate_normal(truth, SBC_S, size=SBC_M)
+    post = ConjugatePosterior(ys)
+    res = mcmc.sample(post, post.map_point, scale=1e-3, rng=rng, min_steps=min_steps, max_steps=max_steps,
+                      tau_factor=tau_factor, tau_rtol=tau_rtol, check_every=25)
+    lo, hi = np.quantile(res.samples, [0.05, 0.95], axis=0)
+    draws = res.samples[rng.choice(len(res.samples), SBC_DRAWS, replace=False)]
+    return (lo < truth) & (truth < hi), (draws < truth).sum(axis=0)
+
+
+def sbc_check(n_reps, seed, n_jobs=2, **kw):
+    out = mcmc.map_frames(partial(sbc_replication, **kw), range(n_reps), n_jobs=n_jobs, seed=seed)
+    inside = np.array([o[0] for o in out])
+    ranks = np.array([o[1] for o in out])
+    coverage = inside.mean()
+    # Ranks 0..19 in 10 bins of two; one chi-square test per dimension.
+    pvals = [stats.chisquare(np.bincount(ranks[:, d] // 2, minlength=10)).pvalue for d in range(2)]
+    return coverage, pvals
+
+
+def test_sbc_calibration_on_a_conjugate_gaussian_model():
+    coverage, pvals = sbc_check(200, seed=2024)
+    assert 0.85 <= coverage <= 0.95, coverage
+    assert min(pvals) > 0.01, pvals
+
+
+def test_sbc_detects_a_miscalibrated_sampler():
+    # The same check on a sampler that is stopped right after leaving its tiny starting ball (under-dispersed
+    # samples) must fail: the test has teeth.
+    coverage, pvals = sbc_check(60, seed=7, min_steps=15, max_steps=15)
+    assert coverage < 0.85 or min(pvals) < 0.01
