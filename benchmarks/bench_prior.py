@@ -84,6 +84,13 @@ def interpolation_error(prior, full, idx):
     return rms_deg(prior.predict(0.5 * (prior.X[:-1] + prior.X[1:]))[0], full[mid])
 
 
+def length_ratio(prior):
+    """Kernel length scale 1/sqrt(gamma) over the median step between consecutive training
+    latents: < 1 means a spiky fit (neighbouring frames barely correlated)."""
+    step = np.median(np.linalg.norm(np.diff(prior.X, axis=0), axis=1))
+    return float(1 / np.sqrt(prior.gamma) / step)
+
+
 def table(title, header, rows):
     print(f"\n{title}")
     print("| " + " | ".join(header) + " |")
@@ -113,7 +120,7 @@ def main(argv=None):
             rows.append([name, str(q), f"{rms_deg(reconstruct(sg, te), te):.2f}",
                          f"{rms_deg(pca_projection(tr, te, q), te):.2f}",
                          f"{rms_deg(reconstruct(pp, te), te):.2f}", f"{nn:.2f}",
-                         f"{len(sg.active)}/{len(tr)}", f"{1 / np.sqrt(sg.gamma):.2f}"])
+                         f"{len(sg.active)}/{len(tr)}", f"{length_ratio(sg):.1f}"])
             if name == "golf":
                 lin = rms_deg(0.5 * (g_full[g_idx[:-1]] + g_full[g_idx[1:]]),
                               g_full[(g_idx[:-1] + g_idx[1:]) // 2])
@@ -124,7 +131,7 @@ def main(argv=None):
                               f"{min(times):.2f}"])
     table("Held-out reconstruction, RMS degrees (y* = f(argmin_x L))",
           ["data", "q", "SGPLVM", "PCA proj.", "PPCA argmin L", "nearest nb.", "active M/N",
-           "length scale 1/sqrt(gamma)"], rows)
+           "ℓ / latent step"], rows)
     table("Golf: latent midpoint interpolation vs in-between held-out frames, RMS degrees",
           ["q", "SGPLVM f(midpoint)", "linear pose interpolation"], interp_rows)
     table(f"SGPLVM training time, seconds (median of {args.repeats})",
@@ -142,7 +149,10 @@ def main(argv=None):
         ("scale_floor 2 deg", dict(scale_floor=d2r(2.0))),
         ("noise_floor 1e-2", dict(noise_floor=1e-2)),
         ("no noise floor", dict(noise_floor=0.0)),
-        ("dedup 1 deg", dict(min_separation=d2r(1.0))),
+        ("naive, run to convergence (maxiter 5000)", dict(
+            min_separation=0.0, scale_floor=0.0, noise_floor=0.0, maxiter=5000)),
+        ("default, maxiter 3000", dict(maxiter=3000)),
+        ("dedup: drop poses within 1 deg RMS", dict(min_separation=d2r(1.0))),
         ("M = 12", dict(active_set=12)),
         ("M = 24", dict(active_set=24)),
         ("M = N", dict(active_set=-1)),
@@ -159,9 +169,9 @@ def main(argv=None):
                 cell = f"{rms_deg(reconstruct(sg, te), te):.2f}"
                 if name == "golf":
                     cell += f" / {interpolation_error(sg, g_full, g_idx):.2f}"
-                row.append(cell + f" ({t:.1f}s, γ={sg.gamma:.3g})")
+                row.append(cell + f" ({t:.1f}s, ℓ/step={length_ratio(sg):.2f})")
         abl.append(row)
-    table("Ablation: held-out RMS deg (golf: held-out / interpolation), fit time, gamma",
+    table("Ablation: held-out RMS deg (golf: held-out / interpolation), fit time, ℓ / latent step",
           ["variant", "golf q=2", "golf q=3", "walk q=2", "walk q=3"], abl)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from sgprob.errors import InputError, SgprobError
 
 EXIT_INPUT_ERROR = 2
+OBSERVATION_FPS = 30.0  # the paper's video rate; simulate subsamples mocap down to it by default
 
 
 def _frame_range(text: str | None) -> tuple[int, int | None]:
@@ -61,6 +62,7 @@ def _progress(args: argparse.Namespace) -> bool:
 
 
 def cmd_train(args: argparse.Namespace) -> str:
+    from sgprob.models import save_model
     from sgprob.training import train_prior
 
     motion = _load_motion(args)
@@ -75,7 +77,7 @@ def cmd_train(args: argparse.Namespace) -> str:
         active_set=args.active_set,
         rng=args.seed,
     )
-    bundle.save(args.out)
+    save_model(args.out, bundle.prior, bundle.skeleton, bundle.layout, bundle.training_poses, bundle.meta)
     prior = bundle.prior
     return f"trained {prior.kind} (q={prior.latent_dim}) on {len(bundle.training_poses)} poses -> {args.out}"
 
@@ -88,6 +90,7 @@ def cmd_simulate(args: argparse.Namespace) -> str:
     if args.scale != 1.0:
         motion = motion.with_skeleton(motion.skeleton.scaled(args.scale))
     keypoints = [name.strip() for name in args.keypoints.split(",") if name.strip()]
+    step = args.step if args.step is not None else max(1, round(motion.fps / OBSERVATION_FPS))
     observations, truth = simulate(
         motion,
         keypoints,
@@ -97,7 +100,7 @@ def cmd_simulate(args: argparse.Namespace) -> str:
         dropout=args.dropout,
         start=start,
         stop=stop,
-        step=args.step,
+        step=step,
         rng=args.seed,
     )
     write_observations(observations, args.out)
@@ -231,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = verb("simulate", cmd_simulate, "make an observation file (and ground truth) from motion capture")
     _add_motion_arguments(sim)
-    sim.add_argument("--step", type=int, default=4, help="keep every K-th frame (4: 120 -> 30 fps)")
+    sim.add_argument("--step", type=int, default=None, help="keep every K-th frame (default: down to 30 fps)")
     sim.add_argument("--keypoints", required=True, help="comma-separated joint names")
     sim.add_argument("--noise", type=float, default=3.0, help="Gaussian pixel noise sigma")
     sim.add_argument("--dropout", type=float, default=0.0, help="probability that a keypoint is missing")
@@ -289,16 +292,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _print_error(message: str) -> None:
+    """One line on stderr, whatever the message holds."""
+    print("sgprob: error: " + " ".join(message.split()), file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         print(args.handler(args))
     except SgprobError as error:
-        print(f"sgprob: error: {error}", file=sys.stderr)
+        _print_error(str(error))
         return EXIT_INPUT_ERROR
     except OSError as error:
-        print(f"sgprob: error: {error.filename or ''}: {error.strerror or error}", file=sys.stderr)
+        where = f"{error.filename}: " if error.filename else ""
+        _print_error(f"{where}{error.strerror or error}")
         return EXIT_INPUT_ERROR
     return 0
 

@@ -329,7 +329,7 @@ class ReprojectionLikelihood:
 
         self._base, self._chan = _channel_map(layout, 6, n_pose)
         self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
-        self._kin = _KeypointKinematics(skeleton, self.joint_index, self._chan)
+        self._kin = _KeypointKinematics(skeleton, self.joint_index, self._chan) if self.n_visible else None
 
     def channels(self, thetas) -> np.ndarray:
         """``(…, C)`` skeleton channels of parameter vectors ``(…, dim)``."""
@@ -380,6 +380,8 @@ class ReprojectionLikelihood:
     def residuals(self, theta) -> np.ndarray:
         """``(K_visible, 2)`` pixel residuals ``u − P(p)`` at θ (for diagnostics)."""
         theta = _as_theta(theta, self.dim)
+        if self.n_visible == 0:
+            return np.zeros((0, 2))
         return self.uv - self.camera.project(self._kin.positions(self.channels(theta[None]))[0])
 
 
@@ -412,6 +414,11 @@ class SecondOrderDynamics:
     blocks (the paper prints ``2y_{t−1} + y_{t−2}``, a typo for the constant-velocity prediction).
     The latent x has no dynamics: the pose prior ties it to y.
 
+    ``damping_G``, ``damping_y`` (κ, default 1 = the paper) shrink the velocity of the prediction,
+    ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2})``. With κ = 1 a constant velocity costs nothing, so a velocity the
+    image does not observe (the root's depth, seen from one camera) persists and integrates into a
+    drift of metres; κ < 1 lets such a velocity decay.
+
     Parameters
     ----------
     prev1, prev2:
@@ -422,7 +429,8 @@ class SecondOrderDynamics:
         the :class:`ParameterLayout` of θ.
     """
 
-    def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout):
+    def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout, damping_G: float = 1.0,
+                 damping_y: float = 1.0):
         sl_G, sl_y, _ = _blocks(params)
         self.params = params
         self.dim = params.size
@@ -437,9 +445,12 @@ class SecondOrderDynamics:
         sigma = np.r_[sg, sy]
         if not np.all(np.isfinite(sigma) & (sigma > 0)):
             raise InputError("dynamics standard deviations must be positive and finite")
+        if not (0.0 <= damping_G <= 1.0 and 0.0 <= damping_y <= 1.0):
+            raise InputError(f"dampings must lie in [0, 1], got {damping_G}, {damping_y}")
         self.sigma = sigma
+        kappa = np.r_[np.full(6, float(damping_G)), np.full(len(sy), float(damping_y))]
         self.mean_theta = prev1.copy()
-        self.mean_theta[self._gy] = 2 * prev1[self._gy] - prev2[self._gy]
+        self.mean_theta[self._gy] = prev1[self._gy] + kappa * (prev1[self._gy] - prev2[self._gy])
 
     @property
     def mean(self) -> np.ndarray:

@@ -30,14 +30,14 @@ from scipy import linalg
 from sgprob.errors import InputError
 
 __all__ = [
+    "GaussianLogDensity",
     "LogDensity",
     "ParameterLayout",
-    "GaussianLogDensity",
     "Reparametrized",
     "as_theta",
     "as_thetas",
-    "check_gradient",
     "check_batch_consistency",
+    "check_gradient",
 ]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -243,7 +243,7 @@ class Reparametrized:
         self._grad_ladj = grad_log_abs_det_jac
 
     @classmethod
-    def affine(cls, base: LogDensity, shift, scale) -> "Reparametrized":
+    def affine(cls, base: LogDensity, shift, scale) -> Reparametrized:
         """θ = shift + scale · u, with ``scale (n, n)`` invertible (or ``(n,)`` for a diagonal).
 
         With ``shift`` the MAP point and ``scale`` the Cholesky factor of the inverse Hessian, u is
@@ -270,7 +270,7 @@ class Reparametrized:
         )
 
     @classmethod
-    def log_transform(cls, base: LogDensity, mask=None) -> "Reparametrized":
+    def log_transform(cls, base: LogDensity, mask=None) -> Reparametrized:
         """θ_i = exp(u_i) for the components where ``mask (n,) bool`` is true (all if None), else θ_i = u_i.
 
         For positive parameters (scales, variances): the sampler sees an unconstrained space.

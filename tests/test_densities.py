@@ -165,7 +165,14 @@ def test_pose_prior_gradient_and_value(walk_prior, kind):
     y = Y[5] + 0.02 * rng.standard_normal(Y.shape[1])
     theta = params.pack(G=rng.standard_normal(6), y=y, x=x)
     assert density.logp(theta) == pytest.approx(-float(prior.pose_nll(x, y)), rel=1e-12)
-    assert check_gradient(density, theta) < 1e-5
+    # eps=1e-5: the SGPLVM's logp is O(1e3) and very curved in x, so 1e-6 steps hit round-off.
+    assert check_gradient(density, theta, eps=1e-5) < 1e-5
+    relaxed = PosePrior(prior, params, variance_weight=0.0)
+    assert check_gradient(relaxed, theta, eps=1e-5) < 1e-5
+    assert check_batch_consistency(relaxed, theta[None]) < 1e-9
+    mean, var = prior.predict(x)
+    expected = density.logp(theta) + 0.5 * Y.shape[1] * np.log(var)
+    assert relaxed.logp(theta) == pytest.approx(expected, rel=1e-10)
     value, grad = density.logp_and_grad(theta)
     assert not grad[params.slices["G"]].any()
     thetas = params.pack(G=np.zeros(6), y=Y[:6], x=prior.X[:6])
@@ -190,6 +197,12 @@ def test_dynamics_value_gradient_mean():
     assert check_gradient(dyn, theta) < 1e-6
     assert not dyn.logp_and_grad(theta)[1][10:].any()
     assert check_batch_consistency(dyn, rng.standard_normal((5, params.size))) < 1e-10
+    damped = SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=0.5, damping_y=0.0)
+    np.testing.assert_allclose(damped.mean[:6], prev1[:6] + 0.5 * (prev1[:6] - prev2[:6]))
+    np.testing.assert_allclose(damped.mean[6:], prev1[6:10])
+    assert check_gradient(damped, theta) < 1e-6
+    with pytest.raises(InputError):
+        SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=1.5)
     with pytest.raises(InputError):
         SecondOrderDynamics(prev1, prev2, sG, -1.0, params)
     with pytest.raises(InputError):

@@ -60,7 +60,7 @@ def test_delta_coordinates_round_trip_and_gradient(walk):
     lik = ReprojectionLikelihood(skeleton, layout, obs.camera, skeleton.indices(KEYPOINTS), obs.uv[0],
                                  obs.confidence[0], params=params)
     wrapped = coords.wrap(FramePosterior([lik, PosePrior(prior, params)]))
-    assert check_gradient(wrapped, phi) < 1e-5
+    assert check_gradient(wrapped, phi, eps=1e-5) < 1e-5
     assert wrapped.logp(phi) == pytest.approx(FramePosterior([lik, PosePrior(prior, params)]).logp(theta))
 
 

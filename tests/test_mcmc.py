@@ -109,7 +109,7 @@ def test_step_continues_the_chain_and_custom_moves_work():
     assert chain.shape == (30, st.n_walkers, 2) and lp.shape == (30, st.n_walkers)
     np.testing.assert_array_equal(st2.coords, chain[-1])
     np.testing.assert_allclose(st2.log_prob, target.logp_batch(st2.coords))
-    st3, chain2, _ = mcmc.step(st2, target, n_steps=5)
+    _, chain2, _ = mcmc.step(st2, target, n_steps=5)
     assert not np.array_equal(chain2[0], chain[-1])
 
 
@@ -236,3 +236,31 @@ def test_sbc_detects_a_miscalibrated_sampler():
     # samples) must fail: the test has teeth.
     coverage, pvals = sbc_check(60, seed=7, min_steps=15, max_steps=15)
     assert coverage < 0.85 or min(pvals) < 0.01
+
+
+class _Gamma:
+    """Gamma(shape k, rate 1) on θ > 0: mean k, variance k."""
+
+    dim = 1
+    k = 3.0
+
+    def logp_batch(self, th):
+        th = np.asarray(th, float)[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(th > 0, (self.k - 1) * np.log(th) - th, -np.inf)
+
+    def logp(self, th):
+        return float(self.logp_batch(np.asarray(th, float)[None])[0])
+
+
+def test_sampling_in_reparametrized_coordinates_recovers_the_target():
+    # Sample u = log θ (unconstrained) and map back; without the Jacobian term the mean would be k − 1.
+    from sgprob.logdensity import Reparametrized
+
+    rep = Reparametrized.log_transform(_Gamma())
+    res = mcmc.sample(rep, rep.to_u(np.array([2.0])), scale=1e-2, rng=3, min_steps=300, max_steps=10_000)
+    theta = rep.to_theta(res.samples)[:, 0]
+    ess = res.ess[0]
+    assert abs(theta.mean() - 3.0) < 4 * np.sqrt(3.0 / ess)
+    # Sample variance of Gamma(3) (excess kurtosis 2): s.e. 2σ²/sqrt(n); second moments mix slower, n = ESS / 2.
+    assert abs(theta.var() - 3.0) < 5 * 2 * 3.0 / np.sqrt(ess / 2)

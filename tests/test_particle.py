@@ -192,7 +192,7 @@ def test_no_resampling_while_ess_is_high():
 def test_log_correction_from_the_proposal_is_added():
     state = pf.init(np.zeros((4, 1)))
     corr = np.log([1.0, 1.0, 2.0, 4.0])
-    state, s = pf.step(state, lambda c, p, r: (c, corr), lambda x: np.zeros(4), rng=0, resample_threshold=0.0)
+    state, _ = pf.step(state, lambda c, p, r: (c, corr), lambda x: np.zeros(4), rng=0, resample_threshold=0.0)
     np.testing.assert_allclose(state.weights, [1 / 8, 1 / 8, 2 / 8, 4 / 8])
 
 

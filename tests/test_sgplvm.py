@@ -158,7 +158,7 @@ def test_greedy_active_set_takes_highest_variance_first():
 
 
 def test_default_active_size_and_dedup():
-    assert default_active_size(35) == 18 and default_active_size(139) == 24
+    assert default_active_size(35) == 18 and default_active_size(139) == 18
     assert default_active_size(5) == 5
     Y = np.repeat(curve_poses(10), 3, axis=0)
     kept = distinct_poses(Y, 1e-3)

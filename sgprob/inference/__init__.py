@@ -8,4 +8,4 @@
 from sgprob.inference import mcmc, particle
 from sgprob.inference.mcmc import map_frames
 
-__all__ = ["mcmc", "particle", "map_frames"]
+__all__ = ["map_frames", "mcmc", "particle"]

@@ -30,6 +30,7 @@ dynamics (and the prior) and flagged in ``TrackingResult.extras['missing_frames'
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 
@@ -58,6 +59,7 @@ class MapConfig:
     sigma_y_fraction, sigma_y_floor: dynamics noise of each pose angle, as a fraction of that angle's
         standard deviation over the training poses, floored (radians).
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
+    damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised.
     prior_weights: continuation schedule of the prior weight (the last one should be 1).
     reparametrize: optimise ``[G, δ, x]`` (True) or ``[G, y, x]`` directly (False).
@@ -73,6 +75,8 @@ class MapConfig:
     sigma_y_fraction: float = 0.2
     sigma_y_floor: float = 0.02
     first_frame_sigma_scale: float = 3.0
+    damping_G: float = 0.5
+    damping_y: float = 1.0
     n_neighbours: int = 3
     n_starts: int = 3
     prior_weights: tuple[float, ...] = (0.1, 1.0)
@@ -347,7 +351,7 @@ def step(state: MapState, uv, confidence) -> MapState:
     history = state.history
     if len(history) >= 2:
         components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
-                                              model.params))
+                                              model.params, cfg.damping_G, cfg.damping_y))
     elif len(history) == 1:
         s = cfg.first_frame_sigma_scale
         components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
@@ -391,6 +395,16 @@ def _predict_missing(model: MapModel, posterior: FramePosterior, history) -> tup
     return theta, evals
 
 
+def _single_blas_thread():
+    """One BLAS thread while tracking: L-BFGS-B's vector operations on ~70 numbers are slowed down
+    several-fold (measured 5x on 2 busy cores) by multi-threaded BLAS synchronisation."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool = False,
           config: MapConfig | None = None):
     """Track every frame of ``observations`` with the MAP backend -> :class:`TrackingResult`.
@@ -408,9 +422,10 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         from tqdm import tqdm
         frames = tqdm(frames, desc="map", unit="frame")
     estimates = []
-    for t in frames:
-        state = step(state, uv[t], conf[t])
-        estimates.append(state.estimate)
+    with _single_blas_thread():
+        for t in frames:
+            state = step(state, uv[t], conf[t])
+            estimates.append(state.estimate)
     model = state.model
     sl = model.params.slices
     thetas = np.array([e.theta for e in estimates]).reshape(len(estimates), model.params.size)

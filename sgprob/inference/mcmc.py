@@ -11,9 +11,9 @@ Choices (see docs/inference.md for the measurements behind them):
 
 - **Run length** is not a fixed guess: the chain runs until it is longer than ``tau_factor`` (50) times the
   integrated autocorrelation time τ of every dimension *and* τ changed by less than ``tau_rtol`` (1 %) since
-  the last check, emcee's documented convergence rule. τ is emcee's ``get_autocorr_time(tol=0)`` estimator
-  (the autocorrelation function averaged over walkers, Sokal's automatic window c = 5), computed by
-  :func:`integrated_time` with one vectorised FFT.
+  the last check (every 100 steps), emcee's documented convergence rule. τ is emcee's
+  ``get_autocorr_time(tol=0)`` estimator (the autocorrelation function averaged over walkers, Sokal's
+  automatic window c = 5), computed by :func:`integrated_time` with batched FFTs.
 - **Burn-in** is ``ceil(2 max τ)`` steps, **thinning** ``max(1, floor(min τ / 2))`` steps.
 - **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
   after burn-in: the number of post-burn-in walker positions divided by the autocorrelation time. Thinning
@@ -48,12 +48,12 @@ __all__ = [
     "SamplingResult",
     "default_moves",
     "init",
-    "step",
+    "integrated_time",
+    "map_frames",
     "run",
     "sample",
+    "step",
     "to_inference_data",
-    "map_frames",
-    "integrated_time",
 ]
 
 
@@ -62,21 +62,26 @@ def integrated_time(chain, c: float = 5.0) -> np.ndarray:
 
     The same estimator as ``emcee.autocorr.integrated_time(chain, c=c, tol=0)`` (the normalised
     autocorrelation function averaged over walkers, summed up to Sokal's automatic window, the first
-    lag m with m >= c·τ(m)), computed with one FFT over all walkers and dimensions instead of one per
-    (walker, dimension): the convergence checks otherwise cost as much as the sampling itself.
+    lag m with m >= c·τ(m)), computed with batched FFTs over walkers and dimensions instead of one call
+    per (walker, dimension), which made the convergence checks cost as much as the sampling itself.
     Returns ``(n,)`` in steps; NaN for a dimension where some walker never moved.
     """
     x = np.asarray(chain, dtype=float)
     if x.ndim != 3 or x.shape[0] < 2:
         raise InputError(f"chain must have shape (steps >= 2, walkers, n), got {x.shape}")
-    steps, _, n = x.shape
+    steps, walkers, n = x.shape
     # Any zero padding to >= 2·steps − 1 gives the same (linear) autocorrelation as emcee's power of two.
     nfft = scipy.fft.next_fast_len(2 * steps - 1, real=True)
-    xt = np.ascontiguousarray(np.moveaxis(x - x.mean(axis=0), 0, -1))  # (walkers, n, steps): FFT on the fast axis
-    f = scipy.fft.rfft(xt, n=nfft, axis=-1)
-    acf = scipy.fft.irfft(f * f.conj(), n=nfft, axis=-1)[..., :steps]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        acf = (acf / acf[..., :1]).mean(axis=0).T  # (steps, n)
+    acf = np.empty((steps, n))
+    # Blocks of dimensions bound the FFT's memory (~16M complex values) for long, high-dimensional chains.
+    block = max(1, (1 << 24) // (walkers * nfft))
+    for d0 in range(0, n, block):
+        xb = x[:, :, d0:d0 + block]
+        xt = np.ascontiguousarray(np.moveaxis(xb - xb.mean(axis=0), 0, -1))  # (walkers, b, steps): fast axis
+        f = scipy.fft.rfft(xt, n=nfft, axis=-1)
+        a = scipy.fft.irfft(f * f.conj(), n=nfft, axis=-1)[..., :steps]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            acf[:, d0:d0 + block] = (a / a[..., :1]).mean(axis=0).T
     taus = 2.0 * np.cumsum(acf, axis=0) - 1.0
     past = np.arange(steps)[:, None] >= c * taus
     window = np.where(past.any(axis=0), past.argmax(axis=0), steps - 1)
@@ -265,8 +270,12 @@ def run(
     ----------
     state : from :func:`init` (or a previous result's ``state``).
     density : the target; ``logp_batch`` is called on half-ensembles ``(W/2, n)``.
-    min_steps, max_steps : bounds on the number of steps; τ is checked every ``check_every`` steps
-        once ``min_steps`` is reached. A run stopped by ``max_steps`` has ``converged=False``.
+    min_steps, max_steps : bounds on the number of steps. A run stopped by ``max_steps`` has
+        ``converged=False``.
+    check_every : τ is checked once ``min_steps`` is reached, then every ``check_every`` steps (skipping
+        checks while the chain is clearly shorter than ``tau_factor · τ``). Each check costs an FFT of the
+        whole chain; the 1 % stability rule needs checks this close together (estimates 10 % of the chain
+        apart differ by more than 1 % from noise alone, which made runs 10x longer).
     tau_factor, tau_rtol : the convergence rule, ``n_steps > tau_factor · τ_i`` and
         ``|Δτ_i| / τ_i < tau_rtol`` for every dimension i.
     moves : emcee moves (a move or a list of ``(move, weight)``); default :func:`default_moves`.
@@ -275,8 +284,9 @@ def run(
     pool : an object with ``map``; then ``density.logp`` is evaluated walker by walker through it.
     """
     min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
-    if not (1 <= min_steps <= max_steps):
-        raise InputError(f"need 1 <= min_steps <= max_steps, got {min_steps}, {max_steps}")
+    if not (2 <= min_steps <= max_steps):
+        # τ needs at least two steps of chain.
+        raise InputError(f"need 2 <= min_steps <= max_steps, got {min_steps}, {max_steps}")
     if check_every < 1:
         raise InputError(f"check_every must be >= 1, got {check_every}")
     if tau_factor <= 0 or tau_rtol <= 0:
@@ -323,7 +333,7 @@ def run(
     n_steps = int(sampler.iteration)
     tau_full = integrated_time(sampler.get_chain())
     if np.all(np.isfinite(tau_full)):
-        burn = int(math.ceil(2.0 * tau_full.max()))
+        burn = math.ceil(2.0 * tau_full.max())
         thin = max(1, int(0.5 * tau_full.min()))
     else:
         burn, thin = n_steps // 2, 1

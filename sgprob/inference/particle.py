@@ -32,16 +32,17 @@ from sgprob.errors import InputError
 
 __all__ = [
     "RESAMPLERS",
+    "FilterResult",
     "ParticleState",
     "StepSummary",
-    "FilterResult",
-    "init",
-    "step",
-    "run",
-    "resample",
     "effective_sample_size",
+    "init",
+    "resample",
+    "run",
+    "step",
     "weighted_quantile",
 ]
+
 
 def _residual_resample(weights: np.ndarray) -> np.ndarray:
     """Residual resampling: floor(N·w_i) copies of particle i, the rest drawn multinomially from the residuals.
@@ -150,14 +151,15 @@ def weighted_quantile(values, weights, q) -> np.ndarray:
     if np.any((qa < 0) | (qa > 1)):
         raise InputError("quantile levels must lie in [0, 1]")
     n = v.shape[0]
-    flat = v.reshape(n, -1)
-    order = np.argsort(flat, axis=0)
-    sorted_v = np.take_along_axis(flat, order, axis=0)
-    cum = np.cumsum(w[order], axis=0) / w.sum()
+    # Columns on the fast axis: sorting (N, m) along the strided first axis was 5x slower.
+    cols = np.ascontiguousarray(v.reshape(n, -1).T)  # (m, N)
+    order = np.argsort(cols, axis=1)
+    sorted_v = np.take_along_axis(cols, order, axis=1)
+    cum = np.cumsum(w[order], axis=1) / w.sum()
     qs = np.atleast_1d(qa)
     # Rounding must not let a quantile fall off the end: q=1 has to select the largest value.
-    idx = np.minimum((cum[None, :, :] < qs[:, None, None] * (1 - 1e-12)).sum(axis=1), n - 1)
-    out = np.take_along_axis(sorted_v, idx, axis=0).reshape((qs.size,) + v.shape[1:])
+    idx = np.minimum((cum[None, :, :] < qs[:, None, None] * (1 - 1e-12)).sum(axis=2), n - 1)  # (Q, m)
+    out = np.take_along_axis(sorted_v, idx.T, axis=1).T.reshape((qs.size,) + v.shape[1:])
     return out[0] if qa.ndim == 0 else out
 
 
@@ -197,7 +199,7 @@ def resample(weights, method: str = "systematic", rng=None) -> np.ndarray:
 
 
 def _check_particles(a, name: str, shape=None) -> np.ndarray:
-    arr = np.array(a, dtype=float)
+    arr = np.asarray(a, dtype=float)
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise InputError(f"{name} must have shape (N, n), got {arr.shape}")
     if shape is not None and arr.shape != shape:
@@ -217,10 +219,10 @@ def init(particles, n_particles: int | None = None, rng=None, previous=None, log
         if n_particles is None or int(n_particles) < 1:
             raise InputError("n_particles (>= 1) is needed when particles is a sampler")
         particles = particles(int(n_particles), np.random.default_rng(rng))
-    x = _check_particles(particles, "particles")
+    x = _check_particles(particles, "particles").copy()
     if n_particles is not None and x.shape[0] != int(n_particles):
         raise InputError(f"expected {n_particles} particles, got {x.shape[0]}")
-    prev = None if previous is None else _check_particles(previous, "previous", x.shape)
+    prev = None if previous is None else _check_particles(previous, "previous", x.shape).copy()
     if log_weights is None:
         lw = np.full(x.shape[0], -np.log(x.shape[0]))
     else:
@@ -239,12 +241,13 @@ def step(
     resample_threshold: float = 0.5,
     method: str = "systematic",
     summarize: Callable[[np.ndarray], np.ndarray] | None = None,
-    quantiles: Sequence[float] = (0.05, 0.95),
+    quantiles: Sequence[float] | None = (0.05, 0.95),
 ) -> tuple[ParticleState, StepSummary]:
     """One SIR step: propose, weight, summarise, and resample if ESS < ``resample_threshold`` · N.
 
     ``summarize(particles (N, n)) -> (N, m)`` picks what the mean and quantiles are reported of (e.g. 3D
-    joint positions); default the state itself. Resampling keeps ``previous`` aligned with the particles.
+    joint positions); default the state itself. ``quantiles=None`` skips them (they need a sort of every
+    column, the largest cost of a step with many particles). Resampling keeps ``previous`` aligned with the particles.
     Raises InputError if the callables return wrong shapes or NaN, or if every particle gets zero weight.
     """
     if not 0.0 <= float(resample_threshold) <= 1.0:
@@ -274,7 +277,10 @@ def step(
 
     values = new if summarize is None else np.asarray(summarize(new), dtype=float).reshape(n_part, -1)
     mean = w @ values
-    qv = weighted_quantile(values, w, np.asarray(quantiles, dtype=float))
+    if quantiles is None:
+        qv = np.empty((0, values.shape[1]))
+    else:
+        qv = weighted_quantile(values, w, np.asarray(quantiles, dtype=float))
 
     previous = state.particles
     resampled = ess < resample_threshold * n_part

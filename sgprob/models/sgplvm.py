@@ -14,15 +14,24 @@ Gauge. Eq. (1) and the hyperprior are exactly invariant under
 ``alpha = 1`` (no loss of generality: any optimum maps onto it), which makes ``1/W_d`` the
 model's signal standard deviation of pose dimension d in radians.
 
-Learning (``schedule='ivm'``, default; Lawrence 2004's IVM-style GPLVM): starting from PCA,
-alternate (i) greedy choice of M active poses, highest predictive variance first (§3.2); (ii)
-L-BFGS on ``beta, gamma, W`` and the active latents, maximising eq. (1) on the active set only;
-(iii) each inactive latent fitted to its pose by minimising eq. (5) given the active set. Two
-regularisers stop the fit from explaining measurement noise with a spiky function (see
-docs/prior.md for the measurements): a floor ``scale_floor`` on each dimension's signal standard
-deviation, ``W_d = (exp(u_d) + scale_floor^2)^-1/2`` (so channels that barely move cannot get huge
-weights), and a floor ``noise_floor`` on the noise variance ``1/beta``.
-``schedule='naive'`` fits all N poses jointly and picks the active set afterwards (ablation).
+Learning (``schedule='joint'``, default): PCA initialisation; one L-BFGS-B run on
+``beta, gamma, W`` and all latents maximising eq. (1) x priors over the training poses; then the
+active set of M poses is chosen greedily, highest predictive variance first (§3.2), and
+prediction (eqs. 6, 7) uses only it. What keeps this from degenerating (docs/prior.md has the
+measurements):
+
+- ``scale_floor`` (default 5 degrees): a floor on each dimension's signal standard deviation,
+  ``W_d = (exp(u_d) + scale_floor^2)^-1/2``. Without it channels that barely move (std < 1
+  degree) get weights up to ~300 and their mocap jitter dominates both the fit and eq. (5).
+- ``noise_floor`` (default 1e-3): ``1/beta >= noise_floor`` (L-BFGS-B bound).
+- a small active set (default 18 = the paper's 19 of 35 golf poses): eq. (5) evaluated on a
+  sparse active set keeps a finite variance between active poses, so poses from other trials are
+  reconstructed on the training manifold instead of being explained by ``sigma2 -> alpha``.
+
+``schedule='ivm'`` is the IVM-style alternative of Lawrence (2004): ``n_outer`` rounds of (i)
+greedy active set, (ii) L-BFGS on ``beta, gamma, W`` and the active latents on the active set
+only, (iii) inactive latents by minimising eq. (5). ``min_separation`` > 0 leaves near-duplicate
+poses out of the joint fit. Both are kept for the ablation; neither helped on golf or walk.
 """
 
 from __future__ import annotations
@@ -31,18 +40,19 @@ import warnings
 
 import numpy as np
 from scipy.linalg import cho_solve
+from scipy.linalg.lapack import dpotri
 from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from sgprob.errors import InputError
 from sgprob.models.base import LatentPrior, as_generator, check_training_poses
 
-#: default floor on a dimension's signal standard deviation (radians) - 2 degrees
-DEFAULT_SCALE_FLOOR = np.deg2rad(2.0)
+#: default floor on a dimension's signal standard deviation (radians) - 5 degrees
+DEFAULT_SCALE_FLOOR = np.deg2rad(5.0)
 #: default floor on the noise variance 1/beta (relative to alpha = 1)
 DEFAULT_NOISE_FLOOR = 1e-3
-#: default minimum RMS distance (radians) between poses fitted jointly - 1 degree
-DEFAULT_SEPARATION = np.deg2rad(1.0)
+#: default minimum RMS distance (radians) between poses fitted jointly - off
+DEFAULT_SEPARATION = 0.0
 
 
 def stable_cholesky(K, what="kernel matrix"):
@@ -90,22 +100,27 @@ def neg_log_posterior(log_beta, log_gamma, u, X, Yc, scale_floor, grad=True):
     M, D = Yc.shape
     beta, gamma = np.exp(log_beta), np.exp(log_gamma)
     W, dlnW_du = scales_from_u(u, scale_floor)
-    Kf = rbf(X, X, gamma)
+    sq = (X * X).sum(1)
+    d2 = np.maximum(sq[:, None] + sq[None] - 2 * X @ X.T, 0.0)
+    Kf = np.exp(-0.5 * gamma * d2)
     K = Kf + (1.0 / beta) * np.eye(M)
     Lc = stable_cholesky(K)
+    # K^-1 from the Cholesky factor (LAPACK potri fills one triangle)
+    Kinv, info = dpotri(Lc, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("kernel matrix inversion failed")
+    Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
     Yw = Yc * W
-    A = cho_solve((Lc, True), Yw)  # K^-1 Y W
+    A = Kinv @ Yw  # K^-1 Y W
     c = (Yw * A).sum(0)  # w_d^2 Y_d^T K^-1 Y_d
     logdet = 2.0 * np.log(np.diag(Lc)).sum()
     val = (0.5 * D * logdet + 0.5 * c.sum() - M * np.log(W).sum()
            + 0.5 * (X * X).sum() + log_beta + log_gamma)
     if not grad:
         return val
-    Kinv = cho_solve((Lc, True), np.eye(M))
     G = 0.5 * (D * Kinv - A @ A.T)  # dval/dK
     g_lb = -np.trace(G) / beta + 1.0
     GK = G * Kf
-    d2 = (X * X).sum(1)[:, None] + (X * X).sum(1)[None] - 2 * X @ X.T
     g_lg = -0.5 * gamma * (GK * d2).sum() + 1.0
     g_u = (c - M) * dlnW_du
     g_X = -2.0 * gamma * (GK.sum(1)[:, None] * X - GK @ X) + X
@@ -150,11 +165,9 @@ def greedy_active_set(X, gamma, beta, M, first=None):
 
 
 def default_active_size(N: int) -> int:
-    """Default number of active points: ``min(N, ceil(12 + sqrt(N)))``.
-
-    Gives 18 of 35 and 24 of 139 (the paper keeps 19 of 35 golf and 24 of 139 walk poses).
-    """
-    return int(min(N, np.ceil(12.0 + np.sqrt(N))))
+    """Default number of active points, ``min(N, 18)`` (the paper keeps 19 of 35 golf and 24 of
+    139 walk poses; 18 generalised best across golf and walk, see docs/prior.md)."""
+    return int(min(N, 18))
 
 
 class SGPLVM(LatentPrior):
@@ -175,14 +188,16 @@ class SGPLVM(LatentPrior):
     # -- learning ------------------------------------------------------------------------
     def fit(self, Y, latent_dim: int = 2, active_set: int | None = None, rng=None, *,
             schedule: str = "joint", scale_floor: float = DEFAULT_SCALE_FLOOR,
-            noise_floor: float = DEFAULT_NOISE_FLOOR, min_separation: float = DEFAULT_SEPARATION, n_outer: int = 4, maxiter: int = 300,
+            noise_floor: float = DEFAULT_NOISE_FLOOR, min_separation: float = DEFAULT_SEPARATION, n_outer: int = 4,
+            maxiter: int = 100,
             min_std: float = 1e-6):
         """Learn the prior from poses ``Y (N,D)`` (radians).
 
         ``active_set``: number of active points M (default ``default_active_size(N)``).
-        ``schedule``: 'ivm' (default) or 'naive' (see module docstring). ``scale_floor``
+        ``schedule``: 'joint' (default) or 'ivm' (see module docstring). ``scale_floor``
         (radians) and ``noise_floor`` as described there (0 disables). ``n_outer``: IVM
-        iterations. ``maxiter``: L-BFGS iterations per parameter fit. ``rng`` is accepted for
+        iterations. ``maxiter``: L-BFGS iterations per parameter fit (100: held-out errors
+        at 100, 150, 200 and 3000 iterations agree within 0.4 degrees, docs/prior.md). ``rng`` is accepted for
         the common interface; the fit is deterministic (PCA initialisation, greedy selection).
         Columns with standard deviation <= ``min_std`` are dropped from the fit with a warning.
         ``min_separation`` (radians, 'joint' schedule): poses closer than this RMS distance to an

@@ -1,0 +1,182 @@
+"""Held-out tracking benchmark of the MAP tracker (SGPLVM vs PCA vs no prior), see docs/tracking.md.
+
+Protocol: learn a prior from ONE exemplar, track *other* motion from simulated keypoints
+(σ = 3 px Gaussian noise, 30 fps), report MPJPE over all skeleton joints (mm), root-relative MPJPE
+and the worst frame.
+
+- golf: 35 poses evenly spaced over cmuGolf.bvh frames 80-399. Tests (all 30 fps, frames 82, 86, …,
+  i.e. between training poses): ``offset`` (face-on), ``short`` (every rotation pulled toward the
+  address pose, y = y_addr + 0.7 (y − y_addr)), ``scaled`` (a golfer with 5 % longer bones; the model
+  keeps its own skeleton), ``az45``/``side`` (camera turned 45° / 90° about the vertical).
+- walk: 35 poses of one cycle of 35_01 (AMC frames 0-139, 120 fps); tests: other walk trials of
+  cmu35WalkJog.mat (30 fps) seen from the side and obliquely (45°).
+
+Run (2 cores, a few minutes per scenario)::
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_tracking.py --out bench.json
+    python benchmarks/bench_tracking.py --scenarios golf-offset,walk-02-side --priors sgplvm,pca3
+
+The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread: the optimiser's tiny vector operations are slowed down, not sped up, by threads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from sgprob.camera import Camera  # noqa: E402
+from sgprob.inference import map as map_backend  # noqa: E402
+from sgprob.mocap import Motion, PoseLayout, read_amc, read_asf, read_bvh, read_gpmat_mat  # noqa: E402
+from sgprob.models import PPCA, SGPLVM, PriorBundle  # noqa: E402
+from sgprob.observations import simulate  # noqa: E402
+from sgprob.results import evaluate  # noqa: E402
+
+GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+# ASF joints name the END of their bone: femur end = knee, tibia end = ankle, head = top of the head,
+# wrist end = hand (the lradius end is the wrist; lwrist is the short bone wrist -> hand).
+WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
+PRIORS = ("sgplvm", "pca2", "pca3", "none")
+
+
+def data_dir() -> Path:
+    return Path(os.environ.get("SGPROB_DATA_DIR", "/work/shared/data/cmu"))
+
+
+def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, seed: int = 0) -> dict:
+    """Priors learned from ``n_poses`` poses evenly spaced over frames ``start..stop-1``."""
+    layout = PoseLayout.from_motion(motion.frames(start, stop))
+    frames = np.round(np.linspace(start, stop - 1, n_poses)).astype(int)
+    poses = layout.split(motion.channels[frames])[1]
+    bundles = {}
+    for kind in kinds:
+        if kind == "none":
+            continue
+        started = time.perf_counter()
+        if kind == "sgplvm":
+            prior = SGPLVM().fit(poses, latent_dim=2, rng=seed)
+        else:
+            prior = PPCA().fit(poses, latent_dim=int(kind[3:]), rng=seed)
+        bundles[kind] = PriorBundle(prior, motion.skeleton, layout, poses,
+                                    {"fit_s": time.perf_counter() - started})
+    return bundles
+
+
+def _with_channels(motion: Motion, channels, skeleton=None) -> Motion:
+    return Motion(skeleton or motion.skeleton, np.asarray(channels), motion.fps, motion.source)
+
+
+def golf_scenarios(kinds):
+    motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
+    bundles = train_bundles(motion, 80, 400, 35, kinds)
+    layout = next(iter(bundles.values())).layout if bundles else PoseLayout.from_motion(motion.frames(80, 400))
+    # "short swing": every non-root rotation pulled 30 % of the way back to the address pose.
+    G, y = layout.split(motion.channels)
+    short = _with_channels(motion, layout.join(G, y[80] + 0.7 * (y - y[80])))
+    tests = {
+        "golf-offset": (motion, "face"),
+        "golf-short": (short, "face"),
+        "golf-scaled": (_with_channels(motion, motion.channels, motion.skeleton.scaled(1.05)), "face"),
+        "golf-az45": (motion, 45.0),
+        "golf-side": (motion, 90.0),
+    }
+    for name, (test_motion, view) in tests.items():
+        yield name, bundles, test_motion, GOLF_KEYPOINTS, view, dict(start=82, stop=None, step=4)
+
+
+def walk_scenarios(kinds, trials=("35_02", "35_03")):
+    skeleton = read_asf(data_dir() / "35" / "35.asf")
+    exemplar = read_amc(data_dir() / "35" / "35_01.amc", skeleton)
+    bundles = train_bundles(exemplar, 0, 140, 35, kinds)
+    for trial in trials:
+        test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skeleton, trial=trial)
+        for view_name, view in (("side", "side"), ("oblique", 45.0)):
+            yield f"walk-{trial[3:]}-{view_name}", bundles, test, WALK_KEYPOINTS, view, dict(start=0, stop=None, step=1)
+
+
+def make_camera(motion: Motion, view, frames):
+    positions = motion.skeleton.forward(motion.channels[frames])
+    if isinstance(view, str):
+        return Camera.preset(view, positions, motion.skeleton)
+    return Camera.preset("face", positions, motion.skeleton, azimuth_deg=float(view))
+
+
+def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=print) -> list[dict]:
+    rows = []
+    for name, bundles, motion, keypoints, view, frames in scenarios:
+        idx = np.arange(motion.n_frames)[slice(frames["start"], frames["stop"], frames["step"])]
+        camera = make_camera(motion, view, idx)
+        obs, truth = simulate(motion, keypoints, camera=camera, noise=3.0, rng=seed, **frames)
+        for kind in kinds:
+            # Without a prior the bundle still supplies the skeleton, layout and initial poses.
+            bundle = bundles[kind] if kind != "none" else next(iter(bundles.values()))
+            started = time.perf_counter()
+            result = map_backend.track(bundle, obs, use_prior=kind != "none", config=config)
+            wall = time.perf_counter() - started
+            m = evaluate(truth, result)
+            row = {
+                "scenario": name, "prior": kind, "frames": int(obs.uv.shape[0]),
+                "mpjpe_mm": round(m["mpjpe_mm"], 1),
+                "root_relative_mpjpe_mm": round(m["root_relative_mpjpe_mm"], 1),
+                "worst_frame": m["worst_frame"], "worst_frame_mpjpe_mm": round(m["worst_frame_mpjpe_mm"], 1),
+                "frames_per_s": round(obs.uv.shape[0] / wall, 2),
+                "evaluations_per_frame": round(float(result.extras["n_evaluations"]) / obs.uv.shape[0], 1),
+            }
+            rows.append(row)
+            log(json.dumps(row))
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| scenario | prior | MPJPE (mm) | root-rel. (mm) | worst frame (mm) | frames/s |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r['prior']} | {r['mpjpe_mm']:.0f} | {r['root_relative_mpjpe_mm']:.0f} | "
+                     f"{r['worst_frame_mpjpe_mm']:.0f} (#{r['worst_frame']}) | {r['frames_per_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenarios", default="all", help="comma-separated names or prefixes (golf, walk), or all")
+    parser.add_argument("--priors", default=",".join(PRIORS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--config", default="{}", help="JSON overrides of MapConfig fields")
+    parser.add_argument("--out", type=Path, help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    kinds = [k for k in args.priors.split(",") if k]
+    unknown = [k for k in kinds if k not in PRIORS]
+    if unknown:
+        parser.error(f"unknown priors {unknown}; choose from {PRIORS}")
+    config = map_backend.MapConfig(**json.loads(args.config))
+    wanted = args.scenarios.split(",")
+    train_kinds = [k for k in kinds if k != "none"] or ["pca2"]
+
+    def selected(gen):
+        for item in gen:
+            if wanted == ["all"] or any(item[0].startswith(w) for w in wanted):
+                yield item
+
+    rows = []
+    if wanted == ["all"] or any(w.startswith("golf") for w in wanted):
+        rows += run(selected(golf_scenarios(train_kinds)), kinds, config, args.seed)
+    if wanted == ["all"] or any(w.startswith("walk") for w in wanted):
+        rows += run(selected(walk_scenarios(train_kinds)), kinds, config, args.seed)
+    print(markdown(rows))
+    if args.out:
+        args.out.write_text(json.dumps({"config": json.loads(args.config), "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

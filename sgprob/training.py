@@ -1,0 +1,56 @@
+"""From a motion-capture exemplar to a prior bundle: frame selection, pose layout, model fit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgprob.errors import InputError
+from sgprob.mocap import Motion, PoseLayout
+from sgprob.models import PPCA, SGPLVM, PriorBundle
+
+PRIOR_CLASSES = {"sgplvm": SGPLVM, "pca": PPCA}
+
+
+def training_frames(n_frames: int, start: int = 0, stop: int | None = None, n_poses: int | None = None) -> np.ndarray:
+    """Indices of frames ``start..stop-1`` evenly subsampled to ``n_poses`` (all of them when None)."""
+    stop = n_frames if stop is None else stop
+    if not 0 <= start < stop <= n_frames:
+        raise InputError(f"frames {start}:{stop} are outside the motion's 0:{n_frames}")
+    if n_poses is None:
+        return np.arange(start, stop)
+    if not 2 <= n_poses <= stop - start:
+        raise InputError(f"--poses must be between 2 and the {stop - start} frames selected, got {n_poses}")
+    return np.unique(np.round(np.linspace(start, stop - 1, n_poses)).astype(int))
+
+
+def train_prior(
+    motion: Motion,
+    start: int = 0,
+    stop: int | None = None,
+    n_poses: int | None = None,
+    kind: str = "sgplvm",
+    latent_dim: int = 2,
+    active_set: int | None = None,
+    rng=None,
+    **fit_options,
+) -> PriorBundle:
+    """Learn a pose prior from frames ``start..stop-1`` of ``motion`` (its own frame indices).
+
+    The pose vector y holds the non-root rotation channels that vary over the selected frames
+    (:class:`~sgprob.mocap.PoseLayout`); the root channels of the same frames are kept in the bundle's
+    ``meta['training_root']`` (N, 6) for the trackers' dynamics.
+    """
+    if kind not in PRIOR_CLASSES:
+        raise InputError(f"kind must be one of {sorted(PRIOR_CLASSES)}, got {kind!r}")
+    frames = training_frames(motion.n_frames, start, stop, n_poses)
+    selected = Motion(motion.skeleton, motion.channels[frames], motion.fps, motion.source)
+    layout = PoseLayout.from_motion(selected)
+    root, poses = layout.split(selected.channels)
+    prior = PRIOR_CLASSES[kind]().fit(poses, latent_dim=latent_dim, active_set=active_set, rng=rng, **fit_options)
+    meta = {
+        "source": str(motion.source),
+        "frames": frames,
+        "fps": float(motion.fps),
+        "training_root": root,
+    }
+    return PriorBundle(prior, motion.skeleton, layout, poses, meta)
