@@ -17,7 +17,9 @@ from sgprob.models import SGPLVM
 from sgprob.observations import Observations, simulate
 from sgprob.results import evaluate
 
-KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "thorax", "head", "lradius", "rradius"]
+KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
+# Fewer starts and iterations than the defaults keep the suite fast; the benchmark uses the defaults.
+FAST = map_backend.MapConfig(n_starts=1, maxiter=40)
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +38,8 @@ def walk(cmu_dir):
 @pytest.fixture(scope="module")
 def walk_obs(walk):
     bundle, motion = walk
-    # 12 frames at 30 fps, starting half-way between training poses.
-    return simulate(motion, KEYPOINTS, camera="face", noise=3.0, rng=1, start=142, stop=190, step=4,
+    # 10 frames at 30 fps of the next walk cycle, seen from the side.
+    return simulate(motion, KEYPOINTS, camera="side", noise=3.0, rng=1, start=142, stop=182, step=4,
                     layout=bundle.layout)
 
 
@@ -67,7 +69,7 @@ def test_delta_coordinates_round_trip_and_gradient(walk):
 def test_track_shapes_and_accuracy(walk, walk_obs):
     bundle, _ = walk
     obs, truth = walk_obs
-    result = map_backend.track(bundle, obs)
+    result = map_backend.track(bundle, obs, config=FAST)
     T, J = truth.joints3d.shape[:2]
     assert result.joints3d.shape == (T, J, 3)
     assert result.latent.shape == (T, 2) and result.pose.shape == (T, bundle.training_poses.shape[1])
@@ -75,11 +77,11 @@ def test_track_shapes_and_accuracy(walk, walk_obs):
     assert np.all(np.isfinite(result.log_posterior)) and np.all(result.runtime_s > 0)
     assert result.extras["missing_frames"].size == 0
     metrics = evaluate(truth, result)
-    # Held-out frames of the same walk, 3 px noise: the tracker stays within a few centimetres.
-    assert metrics["mpjpe_mm"] < 60.0, metrics
-    no_prior = map_backend.track(bundle, obs, use_prior=False)
+    # The next cycle of the exemplar walk, 3 px noise: measured 32 mm (no prior: 125 mm).
+    assert metrics["mpjpe_mm"] < 50.0, metrics
+    no_prior = map_backend.track(bundle, obs, use_prior=False, config=FAST)
     assert no_prior.prior == "none" and no_prior.latent is None
-    assert evaluate(truth, no_prior)["root_relative_mpjpe_mm"] > metrics["root_relative_mpjpe_mm"]
+    assert evaluate(truth, no_prior)["root_relative_mpjpe_mm"] > 2 * metrics["root_relative_mpjpe_mm"]
 
 
 def test_missing_frames_are_predicted_and_flagged(walk, walk_obs):
@@ -92,7 +94,7 @@ def test_missing_frames_are_predicted_and_flagged(walk, walk_obs):
     uv[7, :5] = np.nan  # partially observed frame: tracked normally
     holes = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
                          uv=uv, confidence=conf, init=obs.init)
-    result = map_backend.track(bundle, holes)
+    result = map_backend.track(bundle, holes, config=FAST)
     np.testing.assert_array_equal(result.extras["missing_frames"], [0, 6])
     assert np.all(np.isfinite(result.joints3d))
     # A single missing frame mid-walk is bridged by the dynamics, not lost.
@@ -103,7 +105,7 @@ def test_missing_frames_are_predicted_and_flagged(walk, walk_obs):
 def test_step_is_functional_and_validates(walk, walk_obs):
     bundle, _ = walk
     obs, _ = walk_obs
-    state = map_backend.init(bundle, obs)
+    state = map_backend.init(bundle, obs, config=FAST)
     first = map_backend.step(state, obs.uv[0], obs.confidence[0])
     again = map_backend.step(state, obs.uv[0], obs.confidence[0])
     assert state.t == 0 and state.estimate is None and first.t == 1

@@ -128,6 +128,13 @@ def test_corrupted_file(tmp_path, parts):
         load_model(path)
 
 
+def test_missing_file(tmp_path):
+    from sgprob.errors import DataNotFoundError
+
+    with pytest.raises(DataNotFoundError, match="no such model file"):
+        load_model(tmp_path / "absent.npz")
+
+
 def test_save_rejects_bad_arguments(tmp_path, parts):
     skeleton, layout, Y = parts
     prior = PPCA().fit(Y, latent_dim=2)

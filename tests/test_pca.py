@@ -23,8 +23,9 @@ def test_matches_tipping_bishop_density(model):
     rng = np.random.default_rng(0)
     x, y = rng.normal(size=(2, 2)), model.Y[:2]
     D = model.pose_dim
-    lp = [multivariate_normal(model.predict(x[b])[0], model.sigma2 * np.diag(model.W ** -2.0))
-          .logpdf(y[b]) + multivariate_normal(np.zeros(2), np.eye(2)).logpdf(x[b]) for b in range(2)]
+    cov = model.sigma2 * np.diag(model.W ** -2.0)
+    lp = [multivariate_normal(model.predict(x[b])[0], cov).logpdf(y[b])
+          + multivariate_normal(np.zeros(2), np.eye(2)).logpdf(x[b]) for b in range(2)]
     const = 0.5 * (D + 2) * np.log(2 * np.pi) - np.log(model.W).sum()
     np.testing.assert_allclose(model.pose_nll(x, y), -np.array(lp) - const)
 

@@ -92,7 +92,8 @@ def test_predict_grad_matches_finite_differences(model):
     x = np.array([[0.3, -0.2], [1.0, 0.5]])
     _, _, dm, dv = model.predict_grad(x)
     for b in range(2):
-        num_m = np.stack([fd(lambda z: model.predict(z)[0][d], x[b]) for d in range(model.pose_dim)])
+        num_m = np.stack([fd(lambda z: model.predict(z)[0][d], x[b])
+                          for d in range(model.pose_dim)])
         np.testing.assert_allclose(dm[b], num_m, rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(dv[b], fd(lambda z: model.predict(z)[1], x[b]), rtol=1e-5,
                                    atol=1e-9)

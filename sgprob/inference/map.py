@@ -64,7 +64,7 @@ class MapConfig:
     prior_weights: continuation schedule of the prior weight (the last one should be 1).
     reparametrize: optimise ``[G, δ, x]`` (True) or ``[G, y, x]`` directly (False).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
-        of eq. 10; 0 (default) is the mode in the non-centred coordinates ``(G, δ, x)``.
+        of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
     maxiter: L-BFGS iterations per stage. init_root_iters: iterations of the root-only fits.
     init_candidates: training poses kept from the root-only fits of frames 0 and 1.
     """
@@ -72,17 +72,17 @@ class MapConfig:
     sigma_px: float = 3.0
     robust: float | None = None
     sigma_G: tuple[float, float] = (0.02, 0.03)
-    sigma_y_fraction: float = 0.2
-    sigma_y_floor: float = 0.02
+    sigma_y_fraction: float = 1.0
+    sigma_y_floor: float = 0.05
     first_frame_sigma_scale: float = 3.0
     damping_G: float = 0.5
     damping_y: float = 1.0
     n_neighbours: int = 3
-    n_starts: int = 3
+    n_starts: int = 2
     prior_weights: tuple[float, ...] = (0.1, 1.0)
     reparametrize: bool = True
-    variance_weight: float = 0.0
-    maxiter: int = 100
+    variance_weight: float = 0.5
+    maxiter: int = 60
     init_root_iters: int = 40
     init_candidates: int = 3
 

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sgprob.errors import FormatError, InputError
+from sgprob.errors import DataNotFoundError, FormatError, InputError
 from sgprob.models.pca import PPCA
 from sgprob.models.sgplvm import SGPLVM
 
@@ -65,7 +65,7 @@ def load_model(path) -> PriorBundle:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
-        raise
+        raise DataNotFoundError(f"{path}: no such model file") from None
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
         raise FormatError(f"not a readable .npz model file ({exc})", path=path) from None
 

@@ -176,7 +176,7 @@ class SGPLVM(LatentPrior):
     Fitted attributes: ``X (N,q)`` training latents, ``Y (N,D)`` training poses, ``active (M,)``
     indices of the active set, ``alpha`` (= 1, see gauge), ``beta``, ``gamma``, ``W (D,)``,
     ``mean (D,)``, ``dropped (D,) bool`` (constant columns: predicted by their mean, weight
-    ``1/scale_floor``), ``objective`` (final value of the active-set negative log posterior),
+    ``1/scale_floor``), ``objective`` (final value of the optimised negative log posterior),
     ``info`` (dict of fit options and diagnostics).
     """
 
@@ -188,23 +188,24 @@ class SGPLVM(LatentPrior):
     # -- learning ------------------------------------------------------------------------
     def fit(self, Y, latent_dim: int = 2, active_set: int | None = None, rng=None, *,
             schedule: str = "joint", scale_floor: float = DEFAULT_SCALE_FLOOR,
-            noise_floor: float = DEFAULT_NOISE_FLOOR, min_separation: float = DEFAULT_SEPARATION, n_outer: int = 4,
-            maxiter: int = 100,
+            noise_floor: float = DEFAULT_NOISE_FLOOR,
+            min_separation: float = DEFAULT_SEPARATION, n_outer: int = 4, maxiter: int = 100,
             min_std: float = 1e-6):
         """Learn the prior from poses ``Y (N,D)`` (radians).
 
         ``active_set``: number of active points M (default ``default_active_size(N)``).
         ``schedule``: 'joint' (default) or 'ivm' (see module docstring). ``scale_floor``
         (radians) and ``noise_floor`` as described there (0 disables). ``n_outer``: IVM
-        iterations. ``maxiter``: L-BFGS iterations per parameter fit (100: held-out errors
-        at 100, 150, 200 and 3000 iterations agree within 0.4 degrees, docs/prior.md). ``rng`` is accepted for
-        the common interface; the fit is deterministic (PCA initialisation, greedy selection).
+        iterations. ``maxiter``: L-BFGS iterations per parameter fit (held-out errors at
+        100, 150, 200 and 3000 iterations agree within 0.4 degrees, docs/prior.md). ``rng`` is
+        accepted for the common interface; the fit is deterministic (PCA initialisation, greedy
+        selection).
         Columns with standard deviation <= ``min_std`` are dropped from the fit with a warning.
         ``min_separation`` (radians, 'joint' schedule): poses closer than this RMS distance to an
         earlier pose are left out of the joint fit and get their latents from eq. (5) afterwards.
         """
-        # Small dense problems: multi-threaded BLAS only adds contention (measured 13x slower
-        # on 2 busy cores), so the whole fit runs single-threaded.
+        # Small dense problems: multi-threaded BLAS only adds contention (the golf fit measured
+        # 13x slower on 2 busy cores), so the whole fit runs single-threaded.
         with threadpool_limits(limits=1, user_api="blas"):
             return self._fit(Y, latent_dim, active_set, rng, schedule, scale_floor, noise_floor,
                              min_separation, n_outer, maxiter, min_std)
@@ -223,6 +224,8 @@ class SGPLVM(LatentPrior):
             raise InputError(f"active_set={M} exceeds the number of training poses ({N})")
         if scale_floor < 0 or noise_floor < 0:
             raise InputError("scale_floor and noise_floor must be >= 0")
+        if n_outer < 1 or maxiter < 1:
+            raise InputError("n_outer and maxiter must be >= 1")
         if not keep.all():
             warnings.warn(f"dropping {int((~keep).sum())} constant pose column(s) "
                           f"{np.nonzero(~keep)[0].tolist()} from the fit", RuntimeWarning,
@@ -304,7 +307,6 @@ class SGPLVM(LatentPrior):
         self.active = np.asarray(active, dtype=np.int64)
         self.alpha, self.beta, self.gamma = 1.0, float(np.exp(log_beta)), float(np.exp(log_gamma))
         self.W, self.dropped = W, ~keep
-        self._u, self._scale_floor = u, float(scale_floor)
         self._precompute()
 
     def _precompute(self):
