@@ -20,11 +20,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from sgprob.errors import InputError
-from sgprob.logdensity import ParameterLayout
+from sgprob.logdensity import LogDensity, ParameterLayout
 from sgprob.logdensity import as_theta as _as_theta
 from sgprob.logdensity import as_thetas as _as_thetas
 
 __all__ = [
+    "LogDensity",
+    "ParameterLayout",
     "PosePrior",
     "ReprojectionLikelihood",
     "SecondOrderDynamics",

@@ -8,6 +8,7 @@ import pytest
 
 from sgprob.camera import Camera
 from sgprob.densities import (
+    _KeypointKinematics,
     FramePosterior,
     PosePrior,
     ReprojectionLikelihood,
@@ -47,6 +48,19 @@ def _theta(layout, channels, t, latent=()):
 
 def _observe(skeleton, camera, kidx, channels, t):
     return camera.project(skeleton.forward(channels[t])[kidx])
+
+
+def test_keypoint_kinematics_match_the_skeleton(scene):
+    skeleton, layout, camera, kidx, channels = scene
+    rng = np.random.default_rng(5)
+    ch = channels[:4] + 0.2 * rng.standard_normal(channels[:4].shape)
+    chan = rng.permutation(skeleton.n_channels)[: skeleton.n_channels // 2]
+    kin = _KeypointKinematics(skeleton, kidx, chan)
+    positions, jac = kin.jacobian(ch)
+    ref_positions, ref_jac = skeleton.jacobian(ch)
+    np.testing.assert_allclose(positions, ref_positions[:, kidx], atol=1e-12)
+    np.testing.assert_allclose(jac, ref_jac[:, kidx][..., chan], atol=1e-12)
+    np.testing.assert_allclose(kin.positions(ch), positions, atol=0)
 
 
 def test_reprojection_is_zero_at_truth_and_matches_hand_value(scene):
@@ -151,12 +165,12 @@ def walk_prior(cmu_dir):
     _, Y = layout.split(motion.channels)
     sgplvm = SGPLVM().fit(Y, latent_dim=2, maxiter=50, n_outer=1)
     ppca = PPCA().fit(Y, latent_dim=3)
-    return Y, sgplvm, ppca
+    return Y, sgplvm, ppca, (skeleton, layout, motion.channels)
 
 
 @pytest.mark.parametrize("kind", ["sgplvm", "ppca"])
 def test_pose_prior_gradient_and_value(walk_prior, kind):
-    Y, sgplvm, ppca = walk_prior
+    Y, sgplvm, ppca, _ = walk_prior
     prior = sgplvm if kind == "sgplvm" else ppca
     params = frame_layout(Y.shape[1], prior.latent_dim)
     density = PosePrior(prior, params)
@@ -223,12 +237,10 @@ def test_dynamics_sigmas_from_second_differences():
         dynamics_sigmas(G[:2], y[:2])
 
 
-def test_frame_posterior_sums_and_weights_the_prior(scene, walk_prior):
-    skeleton, layout, camera, kidx, channels = scene
-    Y, sgplvm, _ = walk_prior
-    if len(layout.pose_names) != Y.shape[1]:
-        # The golf skeleton has another pose space; the walk prior only fits the walk scene.
-        pytest.skip("prior trained on the walk skeleton")
+def test_frame_posterior_sums_and_weights_the_prior(walk_prior):
+    Y, sgplvm, _, (skeleton, layout, channels) = walk_prior
+    camera = Camera.preset("side", skeleton.forward(channels), skeleton)
+    kidx = skeleton.indices(WALK_KEYPOINTS)
     params = frame_layout(Y.shape[1], 2)
     uv = _observe(skeleton, camera, kidx, channels, 4)
     lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, np.ones(len(kidx)), params=params)

@@ -281,8 +281,8 @@ def _best_of(model: MapModel, posterior: FramePosterior, starts: np.ndarray) -> 
     return best, best_value, evals
 
 
-def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> np.ndarray:
-    """Fit the root of every training pose to the image (pose fixed); return the fitted ``(N, dim)``.
+def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> tuple[np.ndarray, int]:
+    """Fit the root of every training pose to the image (pose fixed) -> ``(θ (N, dim), evaluations)``.
 
     All N independent 6-parameter problems are solved as one L-BFGS run on their sum, with the
     batched likelihood gradient: one vectorised kinematics call per iteration instead of N.
@@ -300,15 +300,15 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
     res = minimize(objective, base[:, sl].ravel(), jac=True, method="L-BFGS-B",
                    options={"maxiter": model.config.init_root_iters})
     base[:, sl] = res.x.reshape(N, 6)
-    return base
+    return base, int(res.nfev) * N
 
 
 def _first_frames(model: MapModel, likelihood, posterior, G0: np.ndarray, extra=None):
     """Frames 0 and 1: root-only fits of all training poses, then full MAP from the best few."""
-    fitted = _fit_roots(model, likelihood, G0)
+    fitted, evals = _fit_roots(model, likelihood, G0)
     ranked = fitted[np.argsort(-posterior.logp_batch(fitted))[: model.config.init_candidates]]
     starts = ranked if extra is None else np.vstack([extra[None], ranked])
-    best, best_value, evals = starts[0], -np.inf, 0
+    best, best_value = starts[0], -np.inf
     for s in starts:
         theta, value, n = _continuation(model, posterior, s)
         evals += n
