@@ -1,0 +1,717 @@
+"""MCMC posterior sampling of the tracked pose (emcee), frame by frame (paper eqs. 8-12).
+
+Each frame t has the posterior the MAP tracker (:mod:`sgprob.inference.map`) works with,
+``p(G_t, y_t, x_t | I_t, θ̂_{t−1}, θ̂_{t−2}) ∝ p(I_t | G_t, y_t) · exp(−L(x_t, y_t)) · p_dyn(G_t, y_t | θ̂_{t−1}, θ̂_{t−2})``
+(:class:`~sgprob.densities.FramePosterior`: reprojection likelihood, SGPLVM/PPCA pose prior, second-order
+dynamics), conditioned - as in eq. 9 - on the previous frames' *MAP* estimates θ̂. Procedure::
+
+    MAP pass (map.init / map.step over all frames)   -> θ̂_t for every t, hence every frame's conditioning
+    for every frame t (independent given the θ̂; spread over processes by mcmc.map_frames):
+        φ-density: θ = [G, y, x] -> φ = [G, δ, x], y = f(x) + σ(x)/W ⊙ δ, with log|det dθ/dφ|
+        mode in φ (L-BFGS from θ̂_t), Laplace approximation there: φ = φ̂ + L u, u ≈ N(0, I)
+        emcee ensemble in u (vectorize=True): DEMove + an independence move from a Student-t on u
+        run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
+        outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
+
+Why these coordinates (``docs/uncertainty.md``): in θ the prior term ``|W(y − f(x))|²/(2σ²(x))`` ties y to
+a narrow tube around f(x) whose width σ(x)/W changes with x - a funnel. In φ the pose prior of eq. 5 becomes
+exactly ``−|δ|²/2 − |x|²/2`` (its ``(D/2) ln σ²(x)`` term cancels against the Jacobian
+``log|det dθ/dφ| = D ln σ(x) − Σ ln W``), so the funnel is gone and only the image and the dynamics bend
+the posterior. emcee's moves are affine invariant, so the further linear whitening by the Laplace
+approximation does not change their efficiency; it is what makes the fixed independence proposal
+(a multivariate t on u) a good one, and that move is what brings τ down from hundreds of steps (DEMove alone
+in 68 dimensions) to a few.
+
+The pose prior is used with ``variance_weight = 1`` (eq. 5, the density of the generative model) by
+default; the MAP tracker maximises a tempered objective (``MapConfig.variance_weight = 0.5``) whose mode
+tracks better, but that is not the posterior of the model, and only the true posterior is calibrated.
+
+The batched log density is :class:`FastFramePosterior`: the same function as the FramePosterior (a test
+checks equality), with the keypoints' forward kinematics written as per-joint column updates vectorised
+over walkers (5-6x faster than the generic batched kinematics, whose cost is in small stacked matmuls).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field, replace
+
+import emcee
+import numpy as np
+from scipy.optimize import minimize
+
+from sgprob.densities import (
+    FramePosterior,
+    PosePrior,
+    ReprojectionLikelihood,
+    SecondOrderDynamics,
+)
+from sgprob.errors import InputError
+from sgprob.inference import map as map_backend
+from sgprob.inference import mcmc
+from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
+
+__all__ = [
+    "McmcConfig",
+    "FrameSamples",
+    "GaussianBlockPrior",
+    "FastFramePosterior",
+    "StudentIndependenceMove",
+    "delta_density",
+    "frame_posterior",
+    "laplace",
+    "sample_frame",
+    "CalibrationResult",
+    "calibrate",
+    "calibration_quantities",
+    "track",
+]
+
+
+@dataclass(frozen=True)
+class McmcConfig:
+    """Tuning of the MCMC tracker (defaults measured in ``docs/uncertainty.md``).
+
+    map_config: configuration of the MAP pass and of the frame posterior's likelihood and dynamics.
+    variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
+    n_walkers: ensemble size (default ``2·dim + 2``).
+    init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
+    independence_weight: probability of the Student-t independence move at a step (else DEMove).
+    proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
+    min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
+    refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
+    hessian_step: finite-difference step of the Laplace Hessian (in φ units).
+    n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
+    n_summary: draws (at most) used for the joint means and quantiles.
+    no_prior_pose_sd: with ``use_prior=False`` frame 0 has no dynamics and its posterior is improper in
+        the directions the image does not see; a Gaussian on y around the training mean with this many
+        training standard deviations (floored at 0.1 rad) makes it proper.
+    """
+
+    map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
+    variance_weight: float = 1.0
+    n_walkers: int | None = None
+    init_scale: float = 0.1
+    independence_weight: float = 0.9
+    proposal_df: float = 30.0
+    proposal_scale: float = 1.0
+    min_steps: int = 200
+    max_steps: int = 5000
+    check_every: int = 50
+    tau_factor: float = 50.0
+    tau_rtol: float = 0.1
+    refine_iters: int = 50
+    hessian_step: float = 1e-4
+    n_store: int = 200
+    n_summary: int = 2000
+    no_prior_pose_sd: float = 3.0
+
+
+# ---------------------------------------------------------------------------------------- densities
+class GaussianBlockPrior:
+    """``log N(θ[block]; mean, diag(sd²))`` (unnormalised) over the frame's θ: a Gaussian on one block.
+
+    Used for the root prior of the simulation-based calibration (G drawn around a fixed root) and to make
+    the no-prior frame-0 posterior proper. ``mean``, ``sd``: scalars or ``(size of block,)``.
+    """
+
+    def __init__(self, params: ParameterLayout, block: str, mean, sd):
+        if block not in params.slices:
+            raise InputError(f"unknown block {block!r}; the layout has {list(params.names)}")
+        self.params = params
+        self.dim = params.size
+        self._sl = params.slices[block]
+        n = self._sl.stop - self._sl.start
+        try:
+            self.mean = np.broadcast_to(np.asarray(mean, dtype=float), (n,)).copy()
+            self.sd = np.broadcast_to(np.asarray(sd, dtype=float), (n,)).copy()
+        except ValueError:
+            raise InputError(f"mean and sd must be scalars or ({n},)") from None
+        if not np.all(np.isfinite(self.sd) & (self.sd > 0)) or not np.all(np.isfinite(self.mean)):
+            raise InputError("sd must be positive and finite, mean finite")
+
+    def logp_batch(self, thetas) -> np.ndarray:
+        z = (as_thetas(thetas, self.dim)[:, self._sl] - self.mean) / self.sd
+        return -0.5 * np.sum(z * z, axis=1)
+
+    def logp(self, theta) -> float:
+        return float(self.logp_batch(as_theta(theta, self.dim)[None])[0])
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        theta = as_theta(theta, self.dim)
+        z = (theta[self._sl] - self.mean) / self.sd
+        grad = np.zeros(self.dim)
+        grad[self._sl] = -z / self.sd
+        return -0.5 * float(z @ z), grad
+
+
+class _ColumnKinematics:
+    """Keypoint positions of a batch of channel vectors, ``(B, C) -> (B, K, 3)``.
+
+    The same kinematics as the skeleton (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``M_j = R_{a1} R_{a2} …``,
+    ``p_j = p_parent + (R_j | R_parent) · offset_j``), restricted to the keypoints and their ancestors.
+    Rotations are kept as three column arrays ``(B, 3)``; right-multiplying by an elementary rotation
+    about axis a only mixes the other two columns, so a joint costs a dozen vector operations over the
+    batch instead of stacked 3x3 matrix products.
+    """
+
+    _OTHER = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
+
+    def __init__(self, skeleton, keypoints):
+        parents = np.asarray(skeleton.parents)
+        keep: set[int] = set()
+        for k in np.asarray(keypoints):
+            j = int(k)
+            while j >= 0 and j not in keep:
+                keep.add(j)
+                j = int(parents[j])
+        self.joints = sorted(keep)                      # topological: parents first
+        self.parent = {j: int(parents[j]) for j in self.joints}
+        self.offsets = np.asarray(skeleton.offsets, dtype=float)
+        self.own = np.asarray(skeleton.offset_in_own_frame, dtype=bool)
+        pre = np.asarray(skeleton.pre_rotation, dtype=float)
+        self.pre = {j: (None if np.allclose(pre[j], np.eye(3), atol=0, rtol=0) else pre[j]) for j in self.joints}
+        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
+        self.rot = {j: [(kinds[(j, "r" + a)], "xyz".index(a)) for a in skeleton.rotation_order[j]]
+                    for j in self.joints}
+        self.trans = {j: [(ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
+                          if c.joint == j and c.kind[0] == "t"] for j in self.joints}
+        self.keypoints = [int(k) for k in np.asarray(keypoints)]
+        # Rotation channels in evaluation order; _slots[j] = [(row in that list, axis), ...].
+        self._rot_channels = np.array([ci for j in self.joints for ci, _ in self.rot[j]], dtype=int)
+        self._slots, row = {}, 0
+        for j in self.joints:
+            self._slots[j] = [(row + k, axis) for k, (_, axis) in enumerate(self.rot[j])]
+            row += len(self.rot[j])
+
+    @staticmethod
+    def _times(cols, M):
+        """Columns of ``R · M`` for a constant 3x3 M."""
+        return [cols[0] * M[0, j] + cols[1] * M[1, j] + cols[2] * M[2, j] for j in range(3)]
+
+    def positions(self, ch: np.ndarray) -> np.ndarray:
+        B = ch.shape[0]
+        # One cos/sin call for every rotation channel; constants stay (1, 3) rows that broadcast.
+        angles = ch[:, self._rot_channels]
+        cos, sin = np.cos(angles).T[:, :, None], np.sin(angles).T[:, :, None]
+        identity = [np.eye(3)[i][None] for i in range(3)]
+        rot: dict[int, list] = {}
+        pos: dict[int, np.ndarray] = {}
+        for j in self.joints:
+            p = self.parent[j]
+            parent_cols = rot[p] if p >= 0 else identity
+            cols = list(parent_cols) if self.pre[j] is None else self._times(parent_cols, self.pre[j])
+            for slot, axis in self._slots[j]:
+                c, s = cos[slot], sin[slot]
+                a, b = self._OTHER[axis]
+                cols[a], cols[b] = c * cols[a] + s * cols[b], c * cols[b] - s * cols[a]
+            if self.pre[j] is not None:
+                cols = self._times(cols, self.pre[j].T)
+            rot[j] = cols
+            vec = self.offsets[j][None]
+            if self.trans[j]:
+                vec = np.repeat(vec, B, axis=0)
+                for ci, axis in self.trans[j]:
+                    vec[:, axis] += ch[:, ci]
+            if p < 0:
+                pos[j] = np.broadcast_to(vec, (B, 3))   # a root's offset is in world coordinates
+                continue
+            frame = cols if self.own[j] else parent_cols
+            pos[j] = pos[p] + frame[0] * vec[:, 0:1] + frame[1] * vec[:, 1:2] + frame[2] * vec[:, 2:3]
+        return np.stack([np.broadcast_to(pos[k], (B, 3)) for k in self.keypoints], axis=1)
+
+
+class FastFramePosterior:
+    """A :class:`~sgprob.densities.FramePosterior` with a faster ``logp_batch`` (same values).
+
+    ``logp`` and ``logp_and_grad`` are the posterior's own; ``logp_batch`` evaluates the reprojection term
+    with :class:`_ColumnKinematics` and every other component with its own ``logp_batch``.
+    """
+
+    def __init__(self, posterior: FramePosterior):
+        self.posterior = posterior
+        self.dim = posterior.dim
+        likes = [c for c in posterior.components if isinstance(c, ReprojectionLikelihood)]
+        self._others = [(w, c) for w, c in zip(posterior._weights, posterior.components)
+                        if w and not isinstance(c, ReprojectionLikelihood)]
+        self._likes = []
+        for lik in likes:
+            if lik.n_visible:
+                self._likes.append((lik, _ColumnKinematics(lik.skeleton, lik.joint_index)))
+
+    def logp(self, theta) -> float:
+        return self.posterior.logp(theta)
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        return self.posterior.logp_and_grad(theta)
+
+    def logp_batch(self, thetas) -> np.ndarray:
+        thetas = as_thetas(thetas, self.dim)
+        total = np.zeros(len(thetas))
+        for lik, kin in self._likes:
+            residual = lik.uv - lik.camera.project(kin.positions(lik.channels(thetas)))
+            sq = np.sum(residual ** 2, axis=-1)
+            s2 = lik.sigma ** 2
+            if lik.robust is None:
+                total -= (lik.confidence * sq).sum(axis=-1) / (2 * s2)
+            else:
+                nu = lik.robust
+                total -= (lik.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))).sum(axis=-1)
+        for w, c in self._others:
+            total += w * c.logp_batch(thetas)
+        return total
+
+
+def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
+    """The posterior over ``φ = [G, δ, x]``, ``y = f(x) + σ(x)/W ⊙ δ``, with the change-of-variables term.
+
+    ``log|det dθ/dφ| = Σ_i ln(σ(x)/W_i) = (D/2) ln σ²(x) − Σ_i ln W_i`` (dθ/dφ is block triangular with
+    ``diag(σ(x)/W)`` on the δ block), so samples of φ mapped by ``to_theta`` are samples of the posterior.
+    """
+    coords = map_backend.DeltaCoordinates(prior, params)
+    sl_x = params.slices["x"]
+    D = prior.pose_dim
+    log_w = float(np.sum(np.log(prior.W)))
+
+    sl_y = params.slices["y"]
+
+    def forward(phi):
+        # DeltaCoordinates.to_theta also computes df/dx, which the batched density does not need.
+        phi = np.asarray(phi, dtype=float)
+        mean, var = prior.predict(phi[..., sl_x])
+        theta = phi.copy()
+        theta[..., sl_y] = mean + (np.sqrt(var)[..., None] / prior.W) * phi[..., sl_y]
+        return theta
+
+    def ladj(u):
+        return 0.5 * D * np.log(prior.predict(np.asarray(u)[..., sl_x])[1]) - log_w
+
+    def grad_ladj(u):
+        _, var, _, dvar = prior.predict_grad(np.asarray(u)[sl_x])
+        g = np.zeros(params.size)
+        g[sl_x] = 0.5 * D * np.asarray(dvar) / var
+        return g
+
+    return Reparametrized(posterior, forward, coords.to_phi, ladj, vjp=coords.vjp,
+                          grad_log_abs_det_jac=grad_ladj)
+
+
+def laplace(density, center, step: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """Laplace approximation at ``center (n,)``: returns ``(precision (n, n), scale (n, n))``.
+
+    The Hessian comes from finite differences of ``logp_batch`` values in one batched call of
+    ``n(n+1)/2 + n + 1`` points (much cheaper than n gradient evaluations here): central differences on
+    the diagonal, forward differences ``f(x+h_i+h_j) − f(x+h_i) − f(x+h_j) + f(x)`` off it. The result
+    only shapes the whitening and the independence proposal - the sampled density is exact - so the
+    O(h) error of the forward differences is harmless. ``scale`` is ``V Λ^{-1/2}`` from the
+    eigen-decomposition of the precision, with eigenvalues made positive (absolute value, floored at
+    1e-8 of the largest) so that it is always a valid whitening.
+    """
+    x = np.asarray(center, dtype=float)
+    n = x.size
+    h = float(step)
+    eye = np.eye(n) * h
+    i, j = np.triu_indices(n, 1)
+    values = density.logp_batch(np.vstack([x[None], x + eye, x - eye, x + eye[i] + eye[j]]))
+    f0, fp, fm, fpp = values[0], values[1:n + 1], values[n + 1:2 * n + 1], values[2 * n + 1:]
+    H = np.empty((n, n))
+    H[np.arange(n), np.arange(n)] = (fp - 2 * f0 + fm) / h ** 2
+    H[i, j] = H[j, i] = (fpp - fp[i] - fp[j] + f0) / (h * h)
+    precision = -H
+    if not np.all(np.isfinite(precision)):
+        raise InputError("the log density is not finite around the mode; cannot build the Laplace approximation")
+    lam, vec = np.linalg.eigh(0.5 * (precision + precision.T))
+    lam = np.maximum(np.abs(lam), 1e-8 * np.abs(lam).max())
+    return precision, vec / np.sqrt(lam)
+
+
+class StudentIndependenceMove(emcee.moves.MHMove):
+    """Independence Metropolis-Hastings move: every walker proposes a fresh draw from a multivariate t.
+
+    ``q(u) ∝ (1 + |u|²/(ν c²))^{−(ν+n)/2}`` on the Laplace-whitened coordinates, centred on the mode, with
+    ``ν = df`` and ``c = scale``. The acceptance ratio carries ``ln q(u) − ln q(u')``, so the move leaves
+    any target invariant; it is efficient where the target is close to its Laplace approximation, and the
+    t tails keep it safe where the target is wider. Uses emcee's RandomState (seeded by the state).
+    """
+
+    def __init__(self, df: float = 8.0, scale: float = 1.1):
+        if not (df > 0 and scale > 0):
+            raise InputError(f"df and scale must be positive, got {df}, {scale}")
+        self.df = float(df)
+        self.scale = float(scale)
+        super().__init__(self._propose)
+
+    def _log_q(self, u):
+        n = u.shape[-1]
+        return -0.5 * (self.df + n) * np.log1p(np.sum(u * u, axis=-1) / (self.df * self.scale ** 2))
+
+    def _propose(self, coords, random):
+        W, n = coords.shape
+        z = random.standard_normal((W, n))
+        w = random.chisquare(self.df, size=W)
+        new = self.scale * z / np.sqrt(w / self.df)[:, None]
+        return new, self._log_q(coords) - self._log_q(new)
+
+
+# ---------------------------------------------------------------------------------------- one frame
+def frame_posterior(model: map_backend.MapModel, uv, confidence, history=(), variance_weight: float = 1.0,
+                    extra_components=()) -> FramePosterior:
+    """The frame posterior of :func:`sgprob.inference.map.step` for ``uv (K, 2)``, ``confidence (K,)``.
+
+    ``history``: the previous one or two frames' θ (the MAP estimates), as in ``map.step``: two give the
+    second-order dynamics, one the looser zero-velocity dynamics of frame 1, none no dynamics.
+    ``extra_components``: further LogDensity terms over θ (e.g. a :class:`GaussianBlockPrior`).
+    """
+    cfg = model.config
+    lik = ReprojectionLikelihood(model.skeleton, model.layout, model.camera, model.keypoint_indices, uv,
+                                 confidence, sigma=cfg.sigma_px, robust=cfg.robust, params=model.params)
+    components = [lik]
+    if model.prior is not None:
+        components.append(PosePrior(model.prior, model.params, variance_weight))
+    history = tuple(history)
+    if len(history) >= 2:
+        components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
+                                              model.params, cfg.damping_G, cfg.damping_y))
+    elif len(history) == 1:
+        s = cfg.first_frame_sigma_scale
+        components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
+                                              model.params))
+    components.extend(extra_components)
+    return FramePosterior(components)
+
+
+@dataclass
+class FrameSamples:
+    """Posterior draws of one frame and the sampler's diagnostics.
+
+    theta: (S, dim) draws of θ = [G, y, x] (all retained draws, after burn-in and thinning).
+    mode: (dim,) the θ of the φ-mode the sampler was centred on.
+    final_theta: (W, dim) the walkers' θ at the last step (near-independent draws, for rank statistics).
+    ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
+    in steps; acceptance: mean acceptance fraction; n_steps, converged: the run's length and whether
+    the τ rule was met; runtime_s: wall time of mode search + Laplace + sampling.
+    """
+
+    theta: np.ndarray
+    mode: np.ndarray
+    final_theta: np.ndarray
+    ess: np.ndarray
+    tau: np.ndarray
+    acceptance: float
+    n_steps: int
+    converged: bool
+    runtime_s: float
+    result: mcmc.SamplingResult | None = field(default=None, repr=False)
+
+
+def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
+                 config: McmcConfig | None = None, rng=None, keep_result: bool = False) -> FrameSamples:
+    """Sample one frame's posterior (a LogDensity over θ) starting from ``theta_start (dim,)``.
+
+    With a ``prior`` (and its ``params``) the sampler works in φ = [G, δ, x] (:func:`delta_density`),
+    otherwise in θ; in both cases whitened by the Laplace approximation at the mode. ``keep_result``
+    keeps the :class:`mcmc.SamplingResult` (in the whitened coordinates) for ArviZ export.
+    """
+    config = config or McmcConfig()
+    rng = np.random.default_rng(rng)
+    started = time.perf_counter()
+    fast = posterior if isinstance(posterior, FastFramePosterior) else (
+        FastFramePosterior(posterior) if isinstance(posterior, FramePosterior) else posterior)
+    base = delta_density(fast, prior, params) if prior is not None else fast
+    phi0 = base.to_u(theta_start) if prior is not None else as_theta(theta_start, fast.dim)
+
+    def objective(u):
+        value, grad = base.logp_and_grad(u)
+        if not np.isfinite(value) or not np.all(np.isfinite(grad)):
+            return 1e300, np.zeros_like(u)
+        return -value, -grad
+
+    if config.refine_iters > 0:
+        res = minimize(objective, phi0, jac=True, method="L-BFGS-B",
+                       options={"maxiter": config.refine_iters, "gtol": 1e-8})
+        if np.isfinite(res.fun) and res.fun < -base.logp(phi0) + 1e-9:
+            phi0 = res.x
+    _, scale = laplace(base, phi0, config.hessian_step)
+    white = Reparametrized.affine(base, phi0, scale)
+    state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.n_walkers, rng=rng)
+    w = config.independence_weight
+    moves = [(emcee.moves.DEMove(), 1.0 - w), (StudentIndependenceMove(config.proposal_df, config.proposal_scale), w)]
+    moves = [(m, p) for m, p in moves if p > 0]
+    result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
+                      tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
+                      moves=moves)
+    def to_theta(u):
+        phi = white.to_theta(u)
+        return base.to_theta(phi) if prior is not None else phi
+
+    return FrameSamples(theta=to_theta(result.samples), mode=to_theta(np.zeros((1, white.dim)))[0],
+                        final_theta=to_theta(result.state.coords), ess=result.ess, tau=result.tau,
+                        acceptance=float(np.mean(result.acceptance_fraction)), n_steps=result.n_steps,
+                        converged=result.converged, runtime_s=time.perf_counter() - started,
+                        result=result if keep_result else None)
+
+
+# ---------------------------------------------------------------------------------------- tracking
+@dataclass
+class _FrameJob:
+    """Everything one worker needs to sample frame t (picklable)."""
+
+    model: map_backend.MapModel
+    uv: np.ndarray
+    confidence: np.ndarray
+    history: tuple
+    theta_map: np.ndarray
+    config: McmcConfig
+    extra: tuple = ()
+
+
+@dataclass
+class _FrameSummary:
+    theta_mean: np.ndarray
+    joints_mean: np.ndarray
+    joints_q05: np.ndarray
+    joints_q95: np.ndarray
+    store_theta: np.ndarray
+    store_joints: np.ndarray
+    log_posterior: float
+    ess: float
+    tau: float
+    acceptance: float
+    n_steps: int
+    converged: bool
+    runtime_s: float
+
+
+def _single_blas_thread():
+    """One BLAS thread: the sampler's small array operations only lose to thread synchronisation."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
+    """Sample one frame and reduce the draws to what the result file needs (runs in a worker)."""
+    with _single_blas_thread():
+        model, cfg = job.model, job.config
+        posterior = frame_posterior(model, job.uv, job.confidence, job.history, cfg.variance_weight, job.extra)
+        fs = sample_frame(posterior, job.theta_map, model.prior, model.params, cfg, rng)
+        S = len(fs.theta)
+        summary_idx = rng.choice(S, size=min(S, cfg.n_summary), replace=False) if S > cfg.n_summary else np.arange(S)
+        sl = model.params.slices
+        th = fs.theta[summary_idx]
+        joints = model.skeleton.forward(model.layout.join(th[:, sl["G"]], th[:, sl["y"]]))
+        keep = rng.choice(len(th), size=cfg.n_store, replace=len(th) < cfg.n_store)
+        mean = fs.theta.mean(axis=0)
+        return _FrameSummary(
+            theta_mean=mean,
+            joints_mean=joints.mean(axis=0),
+            joints_q05=np.quantile(joints, 0.05, axis=0),
+            joints_q95=np.quantile(joints, 0.95, axis=0),
+            store_theta=th[keep],
+            store_joints=joints[keep],
+            log_posterior=float(posterior.logp(mean)),
+            ess=float(np.min(fs.ess)),
+            tau=float(np.max(fs.tau)),
+            acceptance=fs.acceptance,
+            n_steps=fs.n_steps,
+            converged=fs.converged,
+            runtime_s=fs.runtime_s,
+        )
+
+
+def _no_prior_box(model: map_backend.MapModel, config: McmcConfig) -> GaussianBlockPrior:
+    sd = np.maximum(config.no_prior_pose_sd * model.train_y.std(axis=0), 0.1)
+    return GaussianBlockPrior(model.params, "y", model.train_y.mean(axis=0), sd)
+
+
+def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool = False, n_jobs: int = 1,
+          config: McmcConfig | None = None):
+    """Track every frame with the MCMC backend -> :class:`~sgprob.results.TrackingResult`.
+
+    First the MAP pass over all frames (its estimates are every frame's conditioning), then one emcee run
+    per frame, spread over ``n_jobs`` processes (:func:`mcmc.map_frames`; the result does not depend on
+    ``n_jobs``). ``joints3d`` is the posterior mean of each joint coordinate, ``joints3d_q05``/``q95`` its
+    5 %/95 % quantiles; ``latent``, ``pose`` and ``root`` are posterior means of x, y and G. Extras:
+    ``samples_latent (T, S, q)``, ``samples3d (T, S, J, 3)`` (S = ``config.n_store`` draws per frame;
+    absent when 0), ``ess (T,)`` (min over dimensions), ``autocorr_time (T,)`` (max over dimensions),
+    ``acceptance (T,)``, ``n_steps (T,)``, ``converged (T,)``, ``map_joints3d (T, J, 3)``,
+    ``map_runtime_s (T,)``, ``missing_frames``.
+    """
+    from sgprob.results import TrackingResult
+
+    config = config or McmcConfig()
+    state = map_backend.init(bundle, observations, use_prior=use_prior, config=config.map_config)
+    model = state.model
+    uv = np.asarray(observations.uv, dtype=float)
+    conf = np.asarray(observations.confidence, dtype=float)
+    T = uv.shape[0]
+    frames = range(T)
+    if progress:
+        from tqdm import tqdm
+        frames = tqdm(frames, desc="map pass", unit="frame")
+    jobs, map_times, missing = [], [], []
+    box = () if model.prior is not None else (_no_prior_box(model, config),)
+    with _single_blas_thread():
+        for t in frames:
+            history = state.history
+            state = map_backend.step(state, uv[t], conf[t])
+            est = state.estimate
+            map_times.append(est.runtime_s)
+            if est.missing:
+                missing.append(t)
+            jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, box if not history else ()))
+    out = mcmc.map_frames(_sample_job, jobs, n_jobs=n_jobs, seed=np.random.default_rng(rng))
+
+    sl = model.params.slices
+    theta = np.array([o.theta_mean for o in out]).reshape(T, model.params.size)
+    map_theta = np.array([j.theta_map for j in jobs]).reshape(T, model.params.size)
+    G, y, x = theta[:, sl["G"]], theta[:, sl["y"]], theta[:, sl["x"]]
+    position, rvec = model.skeleton.root_pose_from_channels(G)
+    extras = {
+        "ess": np.array([o.ess for o in out]),
+        "acceptance": np.array([o.acceptance for o in out]),
+        "autocorr_time": np.array([o.tau for o in out]),
+        "n_steps": np.array([o.n_steps for o in out], dtype=np.int64),
+        "converged": np.array([o.converged for o in out], dtype=bool),
+        "map_joints3d": model.skeleton.forward(model.layout.join(map_theta[:, sl["G"]], map_theta[:, sl["y"]]))
+        .reshape(T, -1, 3),
+        "map_runtime_s": np.array(map_times),
+        "missing_frames": np.array(missing, dtype=np.int64),
+    }
+    if config.n_store > 0:
+        extras["samples3d"] = np.array([o.store_joints for o in out])
+        if model.prior is not None:
+            extras["samples_latent"] = np.array([o.store_theta[:, sl["x"]] for o in out])
+    return TrackingResult(
+        joint_names=np.array(model.skeleton.names, dtype=np.str_),
+        joints3d=np.array([o.joints_mean for o in out]),
+        joints3d_q05=np.array([o.joints_q05 for o in out]),
+        joints3d_q95=np.array([o.joints_q95 for o in out]),
+        latent=x if model.prior is not None else None,
+        pose=y,
+        root=np.concatenate([position, rvec], axis=-1),
+        log_posterior=np.array([o.log_posterior for o in out]),
+        runtime_s=np.array(map_times) + np.array([o.runtime_s for o in out]),
+        backend="mcmc",
+        prior=getattr(model.prior, "kind", "none") if model.prior is not None else "none",
+        extras=extras,
+    )
+
+
+# ---------------------------------------------------------------------------------------- calibration
+@dataclass
+class CalibrationResult:
+    """Simulation-based calibration over N draws of m scalar quantities.
+
+    names: (m,) quantity names. ranks: (N, m) rank of the truth among L posterior draws (0..L).
+    inside: (N, m) whether the truth lies in the draws' 5 %-95 % interval. L: draws per rank.
+    ess, runtime_s: (N,) the sampler's min ESS and wall time per draw.
+    """
+
+    names: list
+    ranks: np.ndarray
+    inside: np.ndarray
+    L: int
+    ess: np.ndarray
+    runtime_s: np.ndarray
+
+    def coverage(self) -> np.ndarray:
+        """(m,) fraction of draws whose 90 % interval covers the truth."""
+        return self.inside.mean(axis=0)
+
+    def rank_pvalues(self, bins: int = 10) -> np.ndarray:
+        """(m,) chi-square p-values of the rank histograms against the uniform (``bins`` equal bins)."""
+        from scipy.stats import chisquare
+
+        edges = np.linspace(0, self.L + 1, bins + 1)
+        counts = np.stack([np.histogram(self.ranks[:, k], bins=edges)[0] for k in range(self.ranks.shape[1])])
+        return np.array([chisquare(c).pvalue for c in counts])
+
+
+def calibration_quantities(skeleton, layout, params: ParameterLayout, thetas, joints) -> tuple[list, np.ndarray]:
+    """The scalars checked by :func:`calibrate` for θ ``(B, dim)``: x, G, and the 3D coordinates of ``joints``."""
+    thetas = np.atleast_2d(thetas)
+    sl = params.slices
+    idx = [skeleton.index(j) for j in joints]
+    pos = skeleton.forward(layout.join(thetas[:, sl["G"]], thetas[:, sl["y"]]))[:, idx].reshape(len(thetas), -1)
+    names = ([f"x[{i}]" for i in range(sl["x"].stop - sl["x"].start)] + [f"G[{i}]" for i in range(6)]
+             + [f"{j}.{c}" for j in joints for c in "xyz"])
+    return names, np.hstack([thetas[:, sl["x"]], thetas[:, sl["G"]], pos])
+
+
+def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None, root_sd=(0.05, 0.05),
+              sigma_px: float = 3.0, joints=None, L: int = 99, config: McmcConfig | None = None,
+              progress: bool = False) -> CalibrationResult:
+    """Simulation-based calibration of the single-frame posterior (no dynamics) on the pose model itself.
+
+    Each draw: ``x ~ N(0, I)`` (the latent density of eq. 5 that the posterior uses - not
+    ``prior.sample_latent``, a kernel estimate over the training latents), ``y ~ prior.sample_pose(x)``,
+    ``G ~ N(root, diag(root_sd²))`` (``root_sd = (metres, radians)``), keypoints projected with
+    ``camera`` plus N(0, sigma_px²) pixel noise. The posterior sampled is exactly the generating model:
+    reprojection likelihood (sigma_px) + PosePrior (variance_weight 1) + the Gaussian root prior.
+    The sampler starts from the training pose (root at ``root``) with the highest posterior value, as the
+    MAP tracker's first frame does, then :func:`sample_frame` refines the mode and samples. Ranks use L
+    walkers of the final ensemble (near-independent draws).
+
+    ``camera`` default: the 'face' preset on the training motion; ``root`` default: the first training
+    root; ``joints`` default: the keypoints.
+    """
+    from sgprob.camera import Camera
+
+    rng = np.random.default_rng(rng)
+    config = config or McmcConfig()
+    prior, skeleton, layout = bundle.prior, bundle.skeleton, bundle.layout
+    train_y = np.asarray(bundle.training_poses, dtype=float)
+    train_root = np.asarray(bundle.meta.get("training_root"), dtype=float) if "training_root" in bundle.meta \
+        else None
+    if root is None:
+        if train_root is None:
+            raise InputError("give root: the bundle has no meta['training_root']")
+        root = train_root[0]
+    root = as_theta(root, 6, "root")
+    if camera is None:
+        if train_root is None:
+            raise InputError("give a camera: the bundle has no meta['training_root']")
+        camera = Camera.preset("face", skeleton.forward(layout.join(train_root, train_y)), skeleton)
+    joints = list(keypoints) if joints is None else list(joints)
+    kidx = np.array([skeleton.index(k) for k in keypoints])
+    q, D = prior.latent_dim, prior.pose_dim
+    params = ParameterLayout([("G", 6), ("y", D), ("x", q)])
+    sd_G = np.r_[np.full(3, root_sd[0]), np.full(3, root_sd[1])]
+    train_x = np.asarray(prior.infer_latent(train_y), dtype=float)
+    config = replace(config, variance_weight=1.0)
+    names, all_ranks, all_inside, ess, times = None, [], [], [], []
+    draws = range(int(n_draws))
+    if progress:
+        from tqdm import tqdm
+        draws = tqdm(draws, desc="calibration", unit="draw")
+    with _single_blas_thread():
+        for _ in draws:
+            x = rng.standard_normal(q)
+            y = prior.sample_pose(x, rng)
+            G = root + sd_G * rng.standard_normal(6)
+            truth = params.pack(G=G, y=y, x=x)
+            ch = layout.join(G[None], y[None])
+            uv = camera.project(skeleton.forward(ch)[0, kidx]) + sigma_px * rng.standard_normal((len(kidx), 2))
+            lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, np.ones(len(kidx)), sigma=sigma_px,
+                                         params=params)
+            posterior = FramePosterior([lik, PosePrior(prior, params, 1.0),
+                                        GaussianBlockPrior(params, "G", root, sd_G)])
+            starts = params.pack(G=np.broadcast_to(root, (len(train_y), 6)), y=train_y, x=train_x)
+            start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
+            fs = sample_frame(posterior, start, prior, params, config, rng)
+            final = fs.final_theta
+            last = final[rng.choice(len(final), size=min(L, len(final)), replace=False)]
+            names, qt = calibration_quantities(skeleton, layout, params, truth[None], joints)
+            _, qd = calibration_quantities(skeleton, layout, params, last, joints)
+            _, qs = calibration_quantities(skeleton, layout, params, fs.theta, joints)
+            all_ranks.append(np.sum(qd < qt, axis=0))
+            lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
+            all_inside.append((qt[0] >= lo) & (qt[0] <= hi))
+            ess.append(float(np.min(fs.ess)))
+            times.append(fs.runtime_s)
+    return CalibrationResult(names, np.array(all_ranks), np.array(all_inside), min(L, len(final)),
+                             np.array(ess), np.array(times))
