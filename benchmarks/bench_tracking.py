@@ -27,20 +27,27 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from sgprob.camera import Camera  # noqa: E402
-from sgprob.inference import map as map_backend  # noqa: E402
-from sgprob.mocap import Motion, PoseLayout, read_amc, read_asf, read_bvh, read_gpmat_mat  # noqa: E402
-from sgprob.models import PPCA, SGPLVM, PriorBundle  # noqa: E402
-from sgprob.observations import simulate  # noqa: E402
-from sgprob.results import evaluate  # noqa: E402
+from sgprob.camera import Camera
+from sgprob.inference import map as map_backend
+from sgprob.mocap import (
+    Motion,
+    PoseLayout,
+    read_amc,
+    read_asf,
+    read_bvh,
+    read_gpmat_mat,
+)
+from sgprob.models import PPCA, SGPLVM, PriorBundle
+from sgprob.observations import simulate
+from sgprob.results import evaluate
 
 GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 # ASF joints name the END of their bone: femur end = knee, tibia end = ankle, head = top of the head,
@@ -91,7 +98,7 @@ def golf_scenarios(kinds):
         "golf-side": (motion, 90.0),
     }
     for name, (test_motion, view) in tests.items():
-        yield name, bundles, test_motion, GOLF_KEYPOINTS, view, dict(start=82, stop=None, step=4)
+        yield name, bundles, test_motion, GOLF_KEYPOINTS, view, {"start": 82, "stop": None, "step": 4}
 
 
 def walk_scenarios(kinds, trials=("35_02", "35_03")):
@@ -101,7 +108,7 @@ def walk_scenarios(kinds, trials=("35_02", "35_03")):
     for trial in trials:
         test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skeleton, trial=trial)
         for view_name, view in (("side", "side"), ("oblique", 45.0)):
-            yield f"walk-{trial[3:]}-{view_name}", bundles, test, WALK_KEYPOINTS, view, dict(start=0, stop=None, step=1)
+            yield f"walk-{trial[3:]}-{view_name}", bundles, test, WALK_KEYPOINTS, view, {"start": 0, "stop": None, "step": 1}
 
 
 def make_camera(motion: Motion, view, frames):

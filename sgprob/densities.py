@@ -25,12 +25,12 @@ from sgprob.logdensity import as_theta as _as_theta
 from sgprob.logdensity import as_thetas as _as_thetas
 
 __all__ = [
+    "FramePosterior",
     "LogDensity",
     "ParameterLayout",
     "PosePrior",
     "ReprojectionLikelihood",
     "SecondOrderDynamics",
-    "FramePosterior",
     "dynamics_sigmas",
     "frame_layout",
 ]
@@ -404,7 +404,7 @@ def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01),
         raise InputError(f"expected G (T, 6) and y (T, D) with the same T, got {G.shape} and {y.shape}")
     if len(G) < 3:
         raise InputError("at least 3 frames are needed for second differences")
-    rms = lambda a: np.sqrt(np.mean(np.diff(a, n=2, axis=0) ** 2, axis=0))  # noqa: E731
+    rms = lambda a: np.sqrt(np.mean(np.diff(a, n=2, axis=0) ** 2, axis=0))
     floor = np.r_[np.full(3, floor_G[0]), np.full(3, floor_G[1])]
     return np.maximum(scale * rms(G), floor), np.maximum(scale * rms(y), floor_y)
 

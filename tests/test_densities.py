@@ -8,11 +8,11 @@ import pytest
 
 from sgprob.camera import Camera
 from sgprob.densities import (
-    _KeypointKinematics,
     FramePosterior,
     PosePrior,
     ReprojectionLikelihood,
     SecondOrderDynamics,
+    _KeypointKinematics,
     dynamics_sigmas,
     frame_layout,
 )
@@ -51,7 +51,7 @@ def _observe(skeleton, camera, kidx, channels, t):
 
 
 def test_keypoint_kinematics_match_the_skeleton(scene):
-    skeleton, layout, camera, kidx, channels = scene
+    skeleton, _, _, kidx, channels = scene
     rng = np.random.default_rng(5)
     ch = channels[:4] + 0.2 * rng.standard_normal(channels[:4].shape)
     chan = rng.permutation(skeleton.n_channels)[: skeleton.n_channels // 2]
@@ -184,10 +184,10 @@ def test_pose_prior_gradient_and_value(walk_prior, kind):
     relaxed = PosePrior(prior, params, variance_weight=0.0)
     assert check_gradient(relaxed, theta, eps=1e-5) < 1e-5
     assert check_batch_consistency(relaxed, theta[None]) < 1e-9
-    mean, var = prior.predict(x)
+    _, var = prior.predict(x)
     expected = density.logp(theta) + 0.5 * Y.shape[1] * np.log(var)
     assert relaxed.logp(theta) == pytest.approx(expected, rel=1e-10)
-    value, grad = density.logp_and_grad(theta)
+    _, grad = density.logp_and_grad(theta)
     assert not grad[params.slices["G"]].any()
     thetas = params.pack(G=np.zeros(6), y=Y[:6], x=prior.X[:6])
     assert check_batch_consistency(density, thetas) < 1e-9

@@ -8,7 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood, frame_layout
+from sgprob.densities import (
+    FramePosterior,
+    PosePrior,
+    ReprojectionLikelihood,
+    frame_layout,
+)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.logdensity import check_gradient

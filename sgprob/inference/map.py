@@ -47,7 +47,7 @@ from sgprob.densities import (
 from sgprob.errors import InputError
 from sgprob.logdensity import ParameterLayout, Reparametrized
 
-__all__ = ["MapConfig", "MapModel", "MapState", "FrameEstimate", "DeltaCoordinates", "init", "step", "track"]
+__all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "init", "step", "track"]
 
 
 @dataclass(frozen=True)
@@ -177,7 +177,7 @@ class DeltaCoordinates:
 
     def wrap(self, density) -> Reparametrized:
         """The density in φ with no Jacobian term: the same objective, so its mode maps to θ's mode."""
-        zero = lambda u: np.zeros(np.shape(u)[:-1])  # noqa: E731
+        zero = lambda u: np.zeros(np.shape(u)[:-1])
         return Reparametrized(density, self.to_theta, self.to_phi, zero, vjp=self.vjp,
                               grad_log_abs_det_jac=lambda u: np.zeros(self.dim))
 

@@ -80,6 +80,8 @@ class McmcConfig:
     independence_weight: probability of the Student-t independence move at a step (else DEMove).
     proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
+    pilot_steps: steps of an adaptive burn-in after which the proposal is refitted to the ensemble's mean
+        and covariance (then fixed; the pilot is discarded). 0: the Laplace fit is kept.
     refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
     hessian_step: finite-difference step of the Laplace Hessian (in φ units).
     n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
@@ -102,6 +104,7 @@ class McmcConfig:
     tau_factor: float = 50.0
     tau_rtol: float = 0.1
     refine_iters: int = 50
+    pilot_steps: int = 100
     hessian_step: float = 1e-4
     n_store: int = 200
     n_summary: int = 2000
@@ -438,6 +441,19 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     w = config.independence_weight
     moves = [(emcee.moves.DEMove(), 1.0 - w), (StudentIndependenceMove(config.proposal_df, config.proposal_scale), w)]
     moves = [(m, p) for m, p in moves if p > 0]
+    if config.pilot_steps > 0:
+        # Burn-in that also adapts: the second half of a pilot run gives the posterior's mean and
+        # covariance, a better Gaussian fit than the Laplace approximation where the posterior is skewed
+        # (a latent far from the training data). The proposal is fixed after it, and the pilot discarded.
+        state, chain, _ = mcmc.step(state, white, config.pilot_steps, moves=moves)
+        pts = chain[chain.shape[0] // 2:].reshape(-1, white.dim)
+        phis = white.to_theta(pts)
+        lam, vec = np.linalg.eigh(np.cov(phis.T))
+        refit = vec * np.sqrt(np.maximum(lam, 1e-12 * lam.max()))
+        phi_walkers = white.to_theta(state.coords)
+        white = Reparametrized.affine(base, phis.mean(axis=0), refit)
+        coords = white.to_u(phi_walkers)
+        state = mcmc.EnsembleState(coords, white.logp_batch(coords), state.random_state)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
                       moves=moves)
@@ -644,7 +660,7 @@ def calibration_quantities(skeleton, layout, params: ParameterLayout, thetas, jo
 
 def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None, root_sd=(0.05, 0.05),
               sigma_px: float = 3.0, joints=None, L: int = 99, config: McmcConfig | None = None,
-              progress: bool = False) -> CalibrationResult:
+              n_jobs: int = 1) -> CalibrationResult:
     """Simulation-based calibration of the single-frame posterior (no dynamics) on the pose model itself.
 
     Each draw: ``x ~ N(0, I)`` (the latent density of eq. 5 that the posterior uses - not
@@ -654,7 +670,7 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     reprojection likelihood (sigma_px) + PosePrior (variance_weight 1) + the Gaussian root prior.
     The sampler starts from the training pose (root at ``root``) with the highest posterior value, as the
     MAP tracker's first frame does, then :func:`sample_frame` refines the mode and samples. Ranks use L
-    walkers of the final ensemble (near-independent draws).
+    walkers of the final ensemble (near-independent draws). Draws are spread over ``n_jobs`` processes.
 
     ``camera`` default: the 'face' preset on the training motion; ``root`` default: the first training
     root; ``joints`` default: the keypoints.
@@ -682,36 +698,57 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     params = ParameterLayout([("G", 6), ("y", D), ("x", q)])
     sd_G = np.r_[np.full(3, root_sd[0]), np.full(3, root_sd[1])]
     train_x = np.asarray(prior.infer_latent(train_y), dtype=float)
-    config = replace(config, variance_weight=1.0)
-    names, all_ranks, all_inside, ess, times = None, [], [], [], []
-    draws = range(int(n_draws))
-    if progress:
-        from tqdm import tqdm
-        draws = tqdm(draws, desc="calibration", unit="draw")
+    job = _CalibrationJob(prior, skeleton, layout, camera, kidx, params, root, sd_G, sigma_px, train_y, train_x,
+                          joints, int(L), config)
+    out = mcmc.map_frames(_calibration_draw, [job] * int(n_draws), n_jobs=n_jobs, seed=rng)
+    names = calibration_quantities(skeleton, layout, params, params.pack(G=root, y=train_y[0], x=train_x[0]),
+                                   joints)[0]
+    return CalibrationResult(names, np.array([o[0] for o in out]), np.array([o[1] for o in out]),
+                             min(int(L), out[0][4]) if out else int(L), np.array([o[2] for o in out]),
+                             np.array([o[3] for o in out]))
+
+
+@dataclass
+class _CalibrationJob:
+    prior: object
+    skeleton: object
+    layout: object
+    camera: object
+    kidx: np.ndarray
+    params: ParameterLayout
+    root: np.ndarray
+    sd_G: np.ndarray
+    sigma_px: float
+    train_y: np.ndarray
+    train_x: np.ndarray
+    joints: list
+    L: int
+    config: McmcConfig
+
+
+def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
+    """One draw of :func:`calibrate`: ``(ranks (m,), inside (m,), min ESS, runtime, walkers)``."""
+    prior, params, skeleton, layout = job.prior, job.params, job.skeleton, job.layout
     with _single_blas_thread():
-        for _ in draws:
-            x = rng.standard_normal(q)
-            y = prior.sample_pose(x, rng)
-            G = root + sd_G * rng.standard_normal(6)
-            truth = params.pack(G=G, y=y, x=x)
-            ch = layout.join(G[None], y[None])
-            uv = camera.project(skeleton.forward(ch)[0, kidx]) + sigma_px * rng.standard_normal((len(kidx), 2))
-            lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, np.ones(len(kidx)), sigma=sigma_px,
-                                         params=params)
-            posterior = FramePosterior([lik, PosePrior(prior, params, 1.0),
-                                        GaussianBlockPrior(params, "G", root, sd_G)])
-            starts = params.pack(G=np.broadcast_to(root, (len(train_y), 6)), y=train_y, x=train_x)
-            start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
-            fs = sample_frame(posterior, start, prior, params, config, rng)
-            final = fs.final_theta
-            last = final[rng.choice(len(final), size=min(L, len(final)), replace=False)]
-            names, qt = calibration_quantities(skeleton, layout, params, truth[None], joints)
-            _, qd = calibration_quantities(skeleton, layout, params, last, joints)
-            _, qs = calibration_quantities(skeleton, layout, params, fs.theta, joints)
-            all_ranks.append(np.sum(qd < qt, axis=0))
-            lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
-            all_inside.append((qt[0] >= lo) & (qt[0] <= hi))
-            ess.append(float(np.min(fs.ess)))
-            times.append(fs.runtime_s)
-    return CalibrationResult(names, np.array(all_ranks), np.array(all_inside), min(L, len(final)),
-                             np.array(ess), np.array(times))
+        x = rng.standard_normal(prior.latent_dim)
+        y = prior.sample_pose(x, rng)
+        G = job.root + job.sd_G * rng.standard_normal(6)
+        truth = params.pack(G=G, y=y, x=x)
+        ch = layout.join(G[None], y[None])
+        uv = job.camera.project(skeleton.forward(ch)[0, job.kidx]) + job.sigma_px * rng.standard_normal(
+            (len(job.kidx), 2))
+        lik = ReprojectionLikelihood(skeleton, layout, job.camera, job.kidx, uv, np.ones(len(job.kidx)),
+                                     sigma=job.sigma_px, params=params)
+        posterior = FramePosterior([lik, PosePrior(prior, params, 1.0),
+                                    GaussianBlockPrior(params, "G", job.root, job.sd_G)])
+        starts = params.pack(G=np.broadcast_to(job.root, (len(job.train_y), 6)), y=job.train_y, x=job.train_x)
+        start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
+        fs = sample_frame(posterior, start, prior, params, job.config, rng)
+        final = fs.final_theta
+        last = final[rng.choice(len(final), size=min(job.L, len(final)), replace=False)]
+        _, qt = calibration_quantities(skeleton, layout, params, truth[None], job.joints)
+        _, qd = calibration_quantities(skeleton, layout, params, last, job.joints)
+        _, qs = calibration_quantities(skeleton, layout, params, fs.theta, job.joints)
+        lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
+        return (np.sum(qd < qt, axis=0), (qt[0] >= lo) & (qt[0] <= hi), float(np.min(fs.ess)), fs.runtime_s,
+                len(final))

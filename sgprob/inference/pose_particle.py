@@ -58,7 +58,7 @@ from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import particle
 
-__all__ = ["PFConfig", "PFModel", "PFState", "FrameSummary", "init", "step", "track"]
+__all__ = ["FrameSummary", "PFConfig", "PFModel", "PFState", "init", "step", "track"]
 
 _LOG_2PI = np.log(2 * np.pi)
 
@@ -98,13 +98,13 @@ class PFConfig:
     n_particles: int = 1000
     sigma_px: float = 3.0
     robust: float | None = None
-    sigma_G: tuple[float, float] = (0.01, 0.02)
+    sigma_G: tuple[float, float] = (0.02, 0.03)
     damping_G: float = 0.5
-    sigma_x_fraction: float = 0.05
-    damping_x: float = 1.0
-    latent_jump: float = 0.0
+    sigma_x_fraction: float = 0.1
+    damping_x: float = 0.5
+    latent_jump: float = 0.1
     latent_prior: str = "kde"
-    sigma_delta: float = 0.2
+    sigma_delta: float = 0.1
     sigma_y_fraction: float = 0.1
     sigma_y_floor: float = 0.01
     first_frame_sigma_scale: float = 3.0
@@ -198,7 +198,7 @@ class FrameSummary:
 
 
 # ---------------------------------------------------------------------------- construction
-def init(bundle, observations, use_prior: bool = True, config: PFConfig | None = None, rng=None) -> PFState:
+def init(bundle, observations, use_prior: bool = True, config: PFConfig | None = None) -> PFState:
     """Build the filter for ``observations`` and a prior bundle (no frame is processed yet).
 
     Raises InputError for keypoint names unknown to the skeleton and for observations without an
@@ -421,15 +421,20 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
     else:
         propose = _dynamics_proposal(model, t, guide, alpha if guide is not None else 0.0)
 
+    last = {}   # θ of the weighted particles, reused by the summary (particle.step passes the same array)
+
     def log_weight(phi):
-        theta = to_theta(model, phi)
-        return likelihood.logp_batch(theta) + _prior_potential(model, phi)
+        last["phi"], last["theta"] = phi, to_theta(model, phi)
+        return likelihood.logp_batch(last["theta"]) + _prior_potential(model, phi)
+
+    def summarize(phi):
+        return last["theta"] if last.get("phi") is phi else to_theta(model, phi)
 
     new_particles, summary = particle.step(state.particles, propose, log_weight, rng,
                                            resample_threshold=cfg.resample_threshold, method=cfg.method,
-                                           summarize=lambda phi: to_theta(model, phi), quantiles=None)
+                                           summarize=summarize, quantiles=None)
     theta_mean = summary.mean
-    joints_mean, q05, q95, samples = _joint_summary(model, new_particles, rng)
+    joints_mean, q05, q95, samples = _joint_summary(model, new_particles, summary.resampled, rng)
     log_post = likelihood.logp(theta_mean)
     if model.prior is not None:
         log_post += PosePrior(model.prior, model.params, 1.0).logp(theta_mean)
@@ -438,13 +443,14 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
     return replace(state, particles=new_particles, map_state=map_state, t=t + 1), frame
 
 
-def _joint_summary(model: PFModel, state: particle.ParticleState, rng):
+def _joint_summary(model: PFModel, state: particle.ParticleState, resampled: bool, rng):
     """Weighted mean, 5 % and 95 % quantiles ``(J, 3)`` of every joint, and ``samples3d (S, J, 3)``.
 
     Forward kinematics of all J joints (72 for the CMU golf BVH) for every particle would be the largest
     cost of a step, so with more than ``summary_draws`` particles the summaries are computed from a
     systematic resample of that size (its Monte Carlo error is that of one resampling step, small next
-    to the particle set's own: the ESS is usually far below ``summary_draws``).
+    to the particle set's own: the ESS is usually far below ``summary_draws``). A set that was just
+    resampled is already such a sample, in ancestor order: evenly spaced members of it are used directly.
     """
     cfg = model.config
     n_j = len(model.skeleton.names)
@@ -452,7 +458,7 @@ def _joint_summary(model: PFModel, state: particle.ParticleState, rng):
     if N <= cfg.summary_draws:
         idx, w = np.arange(N), state.weights
     else:
-        idx = particle.resample(state.weights, "systematic", rng)
+        idx = np.arange(N) if resampled else particle.resample(state.weights, "systematic", rng)
         idx = idx[np.linspace(0, N - 1, cfg.summary_draws).round().astype(np.intp)]
         w = np.full(idx.size, 1.0 / idx.size)
     joints = _joints(model, to_theta(model, state.particles[idx]))           # (M, J, 3)

@@ -1,0 +1,165 @@
+"""Benchmark of the MCMC pose tracker (sgprob.inference.pose_mcmc), see docs/uncertainty.md.
+
+Parts (``--parts``, comma-separated):
+
+- ``cost``: golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
+  from frames 82:402 (every 4th, 30 fps) with keypoints LeftLeg, RightLeg, LeftFoot, RightFoot, Head_end,
+  LeftHand, RightHand (σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + pilot +
+  emcee run), steps, max τ, min ESS, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
+  of every joint coordinate and their mean width.
+- ``jobs``: the same sequence (first ``--frames`` frames) with n_jobs=1 and n_jobs=2: wall time of the
+  sampling stage and the speed-up; the results must be identical.
+- ``walk``: held-out walk - prior from one cycle of 35_01 (AMC frames 0:140, 35 poses), observations of
+  trial 35_02 of cmu35WalkJog.mat (30 fps) from the side: MPJPE, coverage, interval width.
+- ``sbc``: simulation-based calibration on the golf prior (single frame, Gaussian root prior, no dynamics)
+  with ``--draws`` (>= 200) draws: coverage of nominal 90 % intervals per quantity and pooled, and
+  chi-square p-values of the rank histograms (10 bins).
+
+Run (2 cores)::
+
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts cost,jobs --frames 20 --out mcmc_cost.json
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc --draws 200 --jobs 2 --out mcmc_sbc.json
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts walk --frames 40 --out mcmc_walk.json
+
+The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from sgprob.inference import pose_mcmc as pm  # noqa: E402
+from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat  # noqa: E402
+from sgprob.observations import simulate  # noqa: E402
+from sgprob.results import evaluate  # noqa: E402
+from sgprob.training import train_prior  # noqa: E402
+
+GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
+
+
+def data_dir() -> Path:
+    return Path(os.environ.get("SGPROB_DATA_DIR", "/work/shared/data/cmu"))
+
+
+def golf(frames: int):
+    motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
+    bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
+    obs, truth = simulate(motion, GOLF_KEYPOINTS, start=82, stop=402, step=4, layout=bundle.layout, rng=1)
+    return bundle, _first(obs, frames), _first_truth(truth, frames)
+
+
+def walk(frames: int):
+    skel = read_asf(data_dir() / "35" / "35.asf")
+    train = read_amc(data_dir() / "35" / "35_01.amc", skel)
+    bundle = train_prior(train, 0, 140, 35, kind="sgplvm", latent_dim=2, rng=0)
+    test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skel, trial="35_02")
+    obs, truth = simulate(test, WALK_KEYPOINTS, camera="side", step=1, layout=bundle.layout, rng=1)
+    return bundle, _first(obs, frames), _first_truth(truth, frames)
+
+
+def _first(obs, n):
+    return type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:n], obs.confidence[:n], obs.init)
+
+
+def _first_truth(truth, n):
+    return type(truth)(truth.joint_names, truth.joints3d[:n], truth.root[:n], truth.backend, truth.prior,
+                       pose=None if truth.pose is None else truth.pose[:n])
+
+
+def summarise(result, truth) -> dict:
+    ex = result.extras
+    m = evaluate(truth, result)
+    map_err = np.linalg.norm(ex["map_joints3d"] - truth.joints3d, axis=-1).mean() * 1000
+    sampling = result.runtime_s - ex["map_runtime_s"]
+    return {
+        "frames": int(result.n_frames),
+        "mpjpe_mm_posterior_mean": m["mpjpe_mm"],
+        "mpjpe_mm_map": float(map_err),
+        "coverage_90": m["coverage_90"],
+        "mean_interval_width_mm": m["mean_interval_width_mm"],
+        "map_s_per_frame": float(np.mean(ex["map_runtime_s"])),
+        "sampling_s_per_frame": {"mean": float(sampling.mean()), "median": float(np.median(sampling)),
+                                 "max": float(sampling.max())},
+        "steps": {"median": float(np.median(ex["n_steps"])), "max": int(ex["n_steps"].max())},
+        "converged_fraction": float(np.mean(ex["converged"])),
+        "autocorr_time_max": {"median": float(np.median(ex["autocorr_time"])), "max": float(ex["autocorr_time"].max())},
+        "ess_min": {"median": float(np.median(ex["ess"])), "min": float(ex["ess"].min())},
+        "acceptance": {"median": float(np.median(ex["acceptance"])), "min": float(ex["acceptance"].min())},
+    }
+
+
+def part_cost(args) -> dict:
+    bundle, obs, truth = golf(args.frames)
+    started = time.perf_counter()
+    result = pm.track(bundle, obs, rng=0, n_jobs=1)
+    out = summarise(result, truth)
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+def part_jobs(args) -> dict:
+    bundle, obs, truth = golf(args.frames)
+    walls = {}
+    results = {}
+    for n in (1, 2):
+        started = time.perf_counter()
+        results[n] = pm.track(bundle, obs, rng=0, n_jobs=n)
+        walls[n] = time.perf_counter() - started
+    map_total = float(np.sum(results[1].extras["map_runtime_s"]))
+    s1, s2 = walls[1] - map_total, walls[2] - map_total
+    return {"frames": args.frames, "wall_s": walls, "map_pass_s": map_total, "sampling_wall_s": {1: s1, 2: s2},
+            "sampling_speedup": s1 / s2,
+            "identical": bool(np.array_equal(results[1].joints3d, results[2].joints3d))}
+
+
+def part_walk(args) -> dict:
+    bundle, obs, truth = walk(args.frames)
+    return summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs), truth)
+
+
+def part_sbc(args) -> dict:
+    motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
+    bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
+    started = time.perf_counter()
+    cal = pm.calibrate(bundle, GOLF_KEYPOINTS, args.draws, rng=0, joints=["Head_end", "LeftHand", "RightFoot"],
+                       n_jobs=args.jobs)
+    p = cal.rank_pvalues(bins=10)
+    return {"draws": args.draws, "wall_s": time.perf_counter() - started,
+            "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
+            "coverage_90_pooled": float(cal.inside.mean()),
+            "rank_chi2_p": dict(zip(cal.names, p.round(4).tolist())),
+            "min_rank_p": float(p.min()), "ess_min": float(cal.ess.min()),
+            "sampling_s_per_draw": float(cal.runtime_s.mean())}
+
+
+PARTS = {"cost": part_cost, "jobs": part_jobs, "walk": part_walk, "sbc": part_sbc}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--parts", default="cost,jobs,walk,sbc")
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--draws", type=int, default=200)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", default="bench_mcmc_tracking.json")
+    args = parser.parse_args()
+    report = {}
+    for name in args.parts.split(","):
+        report[name] = PARTS[name](args)
+        print(name, json.dumps(report[name], indent=1), flush=True)
+    Path(args.out).write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,166 @@
+"""Held-out comparison of the particle filter (100 / 1000 / 10000 particles) with the MAP tracker (and the
+MCMC backend when ``sgprob.inference.pose_mcmc`` exists), see docs/particle.md.
+
+Protocol (as benchmarks/bench_tracking.py, σ = 3 px Gaussian keypoint noise, 30 fps):
+- golf: SGPLVM prior from 35 poses evenly spaced over cmuGolf.bvh frames 80-399 (``train_prior``);
+  test = ``simulate`` of frames 82, 86, ..., 398 (between training poses), face-on camera, keypoints
+  LeftLeg, RightLeg, LeftFoot, RightFoot, Head_end, LeftHand, RightHand.
+- walk: SGPLVM prior from 35 poses of one cycle of 35_01 (AMC frames 0-139); test = the cmu35WalkJog
+  sequence 35_02 (30 fps) seen from the side, keypoints ltibia, rtibia, lfemur, rfemur, thorax, head,
+  lclavicle, lhumerus, lradius.
+
+Metrics: MPJPE over all skeleton joints (mm), root-relative MPJPE, coverage of the true joint coordinates by
+the [q05, q95] intervals (nominal 90 %), mean interval width (mm), steady-state time per frame (frames ≥ 2;
+frames 0-1 include the guiding MAP fits), mean ESS and resampling rate. Particle-filter rows are the mean
+(± standard deviation) over ``--seeds``.
+
+Run (single BLAS thread, data from ``$SGPROB_DATA_DIR``, default ``/work/shared/data/cmu``)::
+
+    PYTHONPATH=. python benchmarks/bench_pf_tracking.py --out pf_bench.json
+    PYTHONPATH=. python benchmarks/bench_pf_tracking.py --scenarios golf --particles 1000 --seeds 0 --backends pf
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+
+import numpy as np
+
+from sgprob.data import load_trial
+from sgprob.inference import map as map_backend
+from sgprob.inference import pose_particle
+from sgprob.observations import simulate
+from sgprob.results import evaluate
+from sgprob.training import train_prior
+
+GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+WALK_KEYPOINTS = ["ltibia", "rtibia", "lfemur", "rfemur", "thorax", "head", "lclavicle", "lhumerus", "lradius"]
+
+
+def scenarios(names, walk_frames: int | None):
+    """Yield ``(name, bundle, observations, truth)``."""
+    if "golf" in names:
+        golf = load_trial("golf")
+        bundle = train_prior(golf, 80, 400, 35, rng=0)
+        obs, truth = simulate(golf, GOLF_KEYPOINTS, camera="face", noise=3.0, rng=0, start=82, stop=402, step=4)
+        yield "golf", bundle, obs, truth
+    if "walk" in names:
+        bundle = train_prior(load_trial("35_01"), 0, 140, 35, rng=0)
+        test = load_trial("35walkjog:35_02")
+        obs, truth = simulate(test, WALK_KEYPOINTS, camera="side", noise=3.0, rng=0, start=0, stop=walk_frames,
+                              step=1)
+        yield "walk-35_02", bundle, obs, truth
+
+
+def metrics_row(truth, result, wall_s: float) -> dict:
+    m = evaluate(truth, result)
+    steady = np.asarray(result.runtime_s)[2:] if result.runtime_s is not None and len(result.runtime_s) > 2 else None
+    row = {
+        "frames": int(result.n_frames),
+        "mpjpe_mm": m["mpjpe_mm"],
+        "root_relative_mpjpe_mm": m["root_relative_mpjpe_mm"],
+        "coverage_90": m.get("coverage_90", float("nan")),
+        "mean_interval_width_mm": m.get("mean_interval_width_mm", float("nan")),
+        "ms_per_frame": 1000.0 * float(steady.mean()) if steady is not None else 1000.0 * wall_s / result.n_frames,
+        "wall_s": wall_s,
+    }
+    if "ess" in result.extras:
+        row["mean_ess"] = float(np.mean(result.extras["ess"]))
+        row["resample_rate"] = float(np.mean(result.extras["resampled"]))
+    return row
+
+
+def run(names, particle_counts, seeds, which, walk_frames, log=print) -> list[dict]:
+    rows = []
+    for name, bundle, obs, truth in scenarios(names, walk_frames):
+        log(f"# {name}: {obs.uv.shape[0]} frames, {len(obs.keypoints)} keypoints")
+        backends = [(b, None) for b in ("map", "mcmc") if b in which]
+        backends += [("pf", n) for n in particle_counts] if "pf" in which else []
+        for backend, n in backends:
+            for seed in (seeds if backend != "map" else [0]):
+                started = time.perf_counter()
+                if backend == "map":
+                    result = map_backend.track(bundle, obs)
+                elif backend == "mcmc":
+                    from sgprob.inference.pose_mcmc import track as track_mcmc
+
+                    result = track_mcmc(bundle, obs, rng=seed)
+                else:
+                    result = pose_particle.track(bundle, obs, rng=seed, n_particles=n)
+                row = {"scenario": name, "backend": backend, "particles": n, "seed": seed,
+                       **metrics_row(truth, result, time.perf_counter() - started)}
+                rows.append(row)
+                log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}))
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    """One line per (scenario, backend, particles): mean ± sd over seeds."""
+    header = ("| scenario | backend | particles | seeds | MPJPE (mm) | root-rel. (mm) | coverage 90 % | "
+              "width (mm) | ms/frame | mean ESS |")
+    lines = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = []
+    for r in rows:
+        key = (r["scenario"], r["backend"], r["particles"])
+        if key not in keys:
+            keys.append(key)
+
+    def cell(values, fmt):
+        v = np.array(values, dtype=float)
+        if np.all(np.isnan(v)):
+            return "-"
+        return fmt.format(np.nanmean(v)) + (f" ± {fmt.format(np.nanstd(v))}" if len(v) > 1 else "")
+
+    for key in keys:
+        group = [r for r in rows if (r["scenario"], r["backend"], r["particles"]) == key]
+        get = lambda k, group=group: [g.get(k, float("nan")) for g in group]
+        lines.append(f"| {key[0]} | {key[1]} | {key[2] or '-'} | {len(group)} | {cell(get('mpjpe_mm'), '{:.0f}')} | "
+                     f"{cell(get('root_relative_mpjpe_mm'), '{:.0f}')} | {cell(get('coverage_90'), '{:.2f}')} | "
+                     f"{cell(get('mean_interval_width_mm'), '{:.0f}')} | {cell(get('ms_per_frame'), '{:.0f}')} | "
+                     f"{cell(get('mean_ess'), '{:.0f}')} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenarios", default="golf,walk", help="comma-separated: golf, walk")
+    parser.add_argument("--particles", default="100,1000,10000")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--walk-frames", type=int, default=None, help="track only the first N walk frames")
+    parser.add_argument("--backends", default=None,
+                        help="comma-separated of map, mcmc, pf (default: all; mcmc only if sgprob.inference.pose_mcmc exists)")
+    parser.add_argument("--out", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    names = [s for s in args.scenarios.split(",") if s]
+    unknown = set(names) - {"golf", "walk"}
+    if unknown:
+        parser.error(f"unknown scenarios {sorted(unknown)}")
+    if args.backends is None:
+        which = ["map", "pf"] + (["mcmc"] if importlib.util.find_spec("sgprob.inference.pose_mcmc") else [])
+    else:
+        which = [b for b in args.backends.split(",") if b]
+    if set(which) - {"map", "mcmc", "pf"}:
+        parser.error(f"unknown backends {sorted(set(which) - {'map', 'mcmc', 'pf'})}")
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        rows = run(names, [int(n) for n in args.particles.split(",") if n],
+                   [int(s) for s in args.seeds.split(",") if s], which, args.walk_frames)
+    print(markdown(rows))
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump({"rows": rows}, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""MCMC pose tracking (sgprob.inference.pose_mcmc): exact fast density, change of variables, moves,
+simulation-based calibration on a small prior, and the tracker end to end (result file, diagnose, n_jobs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from sgprob.densities import FramePosterior, PosePrior
+from sgprob.errors import InputError
+from sgprob.inference import map as map_backend
+from sgprob.inference import mcmc
+from sgprob.inference import pose_mcmc as pm
+from sgprob.logdensity import GaussianLogDensity, ParameterLayout, check_gradient
+from sgprob.mocap import read_bvh
+from sgprob.observations import simulate
+from sgprob.resources_path import resource_path
+from sgprob.training import train_prior
+
+KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+FAST = pm.McmcConfig(min_steps=100, check_every=50, n_store=50, n_summary=500)
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return read_bvh(resource_path("synthetic_golf.bvh"))
+
+
+@pytest.fixture(scope="module")
+def bundle(motion):
+    return train_prior(motion, 0, None, 20, kind="sgplvm", latent_dim=2, rng=0)
+
+
+@pytest.fixture(scope="module")
+def observed(motion, bundle):
+    return simulate(motion, KEYPOINTS, start=2, stop=2 + 4 * 6, step=4, layout=bundle.layout, rng=3)
+
+
+def _frame(bundle, observed, t=2):
+    obs, _ = observed
+    state = map_backend.init(bundle, obs)
+    history = ()
+    for i in range(t + 1):
+        history = state.history
+        state = map_backend.step(state, obs.uv[i], obs.confidence[i])
+    posterior = pm.frame_posterior(state.model, obs.uv[t], obs.confidence[t], history)
+    return state.model, posterior, state.estimate.theta
+
+
+def test_fast_posterior_equals_frame_posterior(bundle, observed):
+    model, posterior, theta = _frame(bundle, observed)
+    fast = pm.FastFramePosterior(posterior)
+    rng = np.random.default_rng(0)
+    thetas = theta + 0.2 * rng.standard_normal((40, posterior.dim))
+    np.testing.assert_allclose(fast.logp_batch(thetas), posterior.logp_batch(thetas), rtol=1e-11, atol=1e-9)
+    assert fast.logp(theta) == posterior.logp(theta)
+
+
+def test_fast_kinematics_with_pre_rotations_and_translations(motion):
+    # A skeleton with non-identity pre-rotations (as ASF has) and a translation channel below the root.
+    sk = motion.skeleton
+    rng = np.random.default_rng(1)
+    pre = np.linalg.qr(rng.standard_normal((len(sk.names), 3, 3)))[0]
+    pre *= np.sign(np.linalg.det(pre))[:, None, None]
+    arrays = dict(sk.to_arrays())
+    key = next(k for k in arrays if "pre" in k)
+    arrays[key] = pre
+    skel = type(sk).from_arrays(arrays)
+    idx = [skel.index(k) for k in KEYPOINTS]
+    ch = motion.channels[:30] + 0.1 * rng.standard_normal(motion.channels[:30].shape)
+    kin = pm._ColumnKinematics(skel, idx)
+    np.testing.assert_allclose(kin.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
+
+
+def test_delta_density_jacobian_and_gradient(bundle, observed):
+    model, posterior, theta = _frame(bundle, observed)
+    dens = pm.delta_density(posterior, model.prior, model.params)
+    phi = dens.to_u(theta) + 0.05 * np.random.default_rng(2).standard_normal(posterior.dim)
+    # log|det dθ/dφ| against a finite-difference Jacobian of the map.
+    h = 1e-6
+    jac = np.stack([(dens.to_theta(phi + h * e) - dens.to_theta(phi - h * e)) / (2 * h) for e in np.eye(len(phi))],
+                   axis=1)
+    assert np.linalg.slogdet(jac)[1] == pytest.approx(float(dens.log_abs_det_jac(phi)), abs=1e-6)
+    np.testing.assert_allclose(dens.to_u(dens.to_theta(phi)), phi, atol=1e-10)
+    assert check_gradient(dens, phi) < 1e-5
+    # In φ the eq.-5 prior is exactly -|δ|²/2 - |x|²/2 (up to a constant).
+    pp = PosePrior(model.prior, model.params, 1.0)
+    prior_phi = pm.delta_density(FramePosterior([pp]), model.prior, model.params)
+    sl = model.params.slices
+    rng = np.random.default_rng(3)
+    phis = phi + rng.standard_normal((5, len(phi)))
+    want = -0.5 * (np.sum(phis[:, sl["y"]] ** 2, 1) + np.sum(phis[:, sl["x"]] ** 2, 1))
+    got = prior_phi.logp_batch(phis)
+    np.testing.assert_allclose(got - got[0], want - want[0], atol=1e-9)
+
+
+def test_sample_frame_recovers_a_gaussian():
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((6, 6))
+    target = GaussianLogDensity(np.arange(6.0), A @ A.T + 0.1 * np.eye(6))
+    fs = pm.sample_frame(target, np.arange(6.0) + 0.3, config=pm.McmcConfig(n_walkers=32), rng=5)
+    assert fs.converged and fs.n_steps >= 50 * fs.tau.max()
+    se = np.sqrt(np.diag(target.cov) / fs.ess)
+    assert np.all(np.abs(fs.theta.mean(0) - target.mean) < 5 * se)
+    np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.1 * np.abs(target.cov).max())
+
+
+def test_independence_move_ratio():
+    move = pm.StudentIndependenceMove(df=5.0, scale=2.0)
+    rs = np.random.RandomState(0)
+    x0 = rs.standard_normal((4, 3))
+    new, factors = move._propose(x0, rs)
+    # ln q(x0) - ln q(x') for the t density, computed independently.
+    lq = lambda u: -0.5 * (5 + 3) * np.log(1 + np.sum(u * u, -1) / (5 * 4.0))  # noqa: E731
+    np.testing.assert_allclose(factors, lq(x0) - lq(new))
+    with pytest.raises(InputError):
+        pm.StudentIndependenceMove(df=0)
+
+
+def test_gaussian_block_prior_gradient():
+    params = ParameterLayout([("G", 6), ("y", 3), ("x", 2)])
+    gp = pm.GaussianBlockPrior(params, "G", np.arange(6.0), 0.5)
+    assert check_gradient(gp, np.random.default_rng(0).standard_normal(11)) < 1e-6
+    with pytest.raises(InputError):
+        pm.GaussianBlockPrior(params, "z", 0.0, 1.0)
+    with pytest.raises(InputError):
+        pm.GaussianBlockPrior(params, "G", 0.0, -1.0)
+
+
+@pytest.fixture(scope="module")
+def pca_bundle(motion):
+    return train_prior(motion, 0, None, 20, kind="pca", latent_dim=2, rng=0)
+
+
+def test_simulation_based_calibration(pca_bundle):
+    """Coverage of nominal 90 % intervals and uniform ranks, on the exact generative model.
+
+    On the PPCA prior, whose latent posterior is unimodal, so the test is about the sampler, the
+    likelihood, the prior and the change of variables, not about mode hopping (the SGPLVM version,
+    which does show a miscalibrated latent, is in the benchmark and docs/uncertainty.md).
+
+    N draws: the number of covered draws of one quantity is Binomial(N, 0.9) when the sampler is
+    right; the band is its central 99.8 % interval (Bonferroni over the quantities checked gives a
+    family-wise false alarm rate of a few per cent), i.e. 0.77-1.0 for N = 40 - wide, but a sampler
+    that ignores the prior or the noise (coverage ~0.3-0.6 here) fails it. The full >= 200-draw
+    version is benchmarks/bench_mcmc_tracking.py.
+    """
+    n = 40
+    cal = pm.calibrate(pca_bundle, KEYPOINTS, n, rng=11, n_jobs=2, joints=["Head_end", "LeftHand"],
+                       config=pm.McmcConfig(min_steps=100, check_every=50, n_summary=2000))
+    lo, hi = binom.ppf(0.001, n, 0.9) / n, binom.ppf(0.999, n, 0.9) / n
+    cov = cal.coverage()
+    assert np.all((cov >= lo) & (cov <= hi)), dict(zip(cal.names, cov))
+    # Pooled over quantities the coverage is much tighter than per quantity.
+    assert 0.82 <= cal.inside.mean() <= 0.97
+    p = cal.rank_pvalues(bins=5)
+    assert np.all(p > 0.01 / len(p)), dict(zip(cal.names, p))
+    assert np.all(cal.ess > 200)
+
+
+def test_track_end_to_end(bundle, observed, tmp_path):
+    from sgprob.diagnostics import diagnose
+    from sgprob.results import evaluate, load_result
+    from sgprob.tracking import track
+
+    obs, truth = observed
+    result = track(bundle, obs, backend="mcmc", rng=0)
+    T, J = obs.uv.shape[0], len(bundle.skeleton.names)
+    assert result.backend == "mcmc" and result.joints3d.shape == (T, J, 3)
+    assert np.all(result.joints3d_q05 <= result.joints3d) and np.all(result.joints3d <= result.joints3d_q95)
+    ex = result.extras
+    assert ex["samples3d"].shape == (T, 200, J, 3) and ex["samples_latent"].shape == (T, 200, 2)
+    for key in ("ess", "acceptance", "autocorr_time"):
+        assert ex[key].shape == (T,) and np.all(np.isfinite(ex[key]))
+    assert np.all(ex["ess"] >= 200) and np.all(ex["n_steps"] >= 50 * ex["autocorr_time"])
+    path = result.save(tmp_path / "r.npz")
+    again = load_result(path)
+    np.testing.assert_array_equal(again.extras["samples3d"], ex["samples3d"])
+    metrics = evaluate(truth, again)
+    assert metrics["mpjpe_mm"] < 150 and 0.0 <= metrics["coverage_90"] <= 1.0
+    summary = diagnose(path, tmp_path / "diag", truth=truth)
+    assert "ess.png" in summary["files"] and "corner_latent.png" in summary["files"]
+
+
+def test_n_jobs_does_not_change_the_result(bundle, observed):
+    obs, _ = observed
+    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:3], obs.confidence[:3], obs.init)
+    one = pm.track(bundle, short, rng=7, n_jobs=1, config=FAST)
+    two = pm.track(bundle, short, rng=7, n_jobs=2, config=FAST)
+    np.testing.assert_array_equal(one.joints3d, two.joints3d)
+    np.testing.assert_array_equal(one.extras["samples3d"], two.extras["samples3d"])
+
+
+def test_arviz_export(bundle, observed):
+    model, posterior, theta = _frame(bundle, observed, t=1)
+    fs = pm.sample_frame(posterior, theta, model.prior, model.params, FAST, rng=0, keep_result=True)
+    idata = mcmc.to_inference_data(fs.result)
+    assert idata.posterior["theta"].shape[0] == fs.result.chain.shape[0]
+
+
+def test_no_prior_track_runs(bundle, observed):
+    obs, _ = observed
+    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:3], obs.confidence[:3], obs.init)
+    result = pm.track(bundle, short, use_prior=False, rng=0, config=FAST)
+    assert result.prior == "none" and result.latent is None and np.all(np.isfinite(result.joints3d))
+    assert "samples_latent" not in result.extras
+

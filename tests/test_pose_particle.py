@@ -1,0 +1,256 @@
+"""The particle-filter tracking backend (sgprob.inference.pose_particle) on the shipped synthetic golf swing:
+coordinates and potentials, the importance weights of the mixture proposals, outputs, reproducibility,
+the global RNG, missing frames, more particles vs fewer, and the CLI end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sgprob.cli import main
+from sgprob.densities import PosePrior
+from sgprob.errors import InputError
+from sgprob.inference import map as map_backend
+from sgprob.inference import particle
+from sgprob.inference import pose_particle as pp
+from sgprob.mocap import read_bvh
+from sgprob.observations import simulate
+from sgprob.resources_path import resource_path
+from sgprob.results import evaluate, load_result
+from sgprob.training import train_prior
+
+KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+# A cheaper guiding MAP tracker for frames 0-1 keeps the suite fast; the benchmark uses the defaults.
+FAST_MAP = map_backend.MapConfig(n_starts=1, maxiter=20, init_candidates=1, init_root_iters=20, prior_weights=(1.0,))
+
+
+def config(**kwargs) -> pp.PFConfig:
+    return pp.PFConfig(map_config=FAST_MAP, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def golf():
+    motion = read_bvh(resource_path("synthetic_golf.bvh"))
+    bundle = train_prior(motion, 0, 400, 25, rng=0)
+    # 10 frames at 30 fps of the backswing, between training poses.
+    obs, truth = simulate(motion, KEYPOINTS, camera="face", noise=3.0, rng=0, start=82, stop=122, step=4)
+    return bundle, obs, truth
+
+
+@pytest.fixture(scope="module")
+def golf_result(golf):
+    bundle, obs, _ = golf
+    return pp.track(bundle, obs, rng=5, n_particles=300, config=config())
+
+
+def test_to_theta_and_potential_match_the_densities(golf):
+    bundle, obs, _ = golf
+    state = pp.init(bundle, obs, config=config(latent_prior="gaussian"))
+    model = state.model
+    rng = np.random.default_rng(0)
+    n = 50
+    phi = np.zeros((n, model.params.size))
+    sl = model.params.slices
+    phi[:, sl["G"]] = model.root_init + 0.01 * rng.standard_normal((n, 6))
+    phi[:, sl["y"]] = rng.standard_normal((n, model.params.sizes[1]))
+    phi[:, sl["x"]] = bundle.prior.X[rng.integers(0, len(bundle.prior.X), n)] + 0.1 * rng.standard_normal((n, 2))
+    theta = pp.to_theta(model, phi)
+    coords = map_backend.DeltaCoordinates(bundle.prior, model.params)
+    np.testing.assert_allclose(theta, coords.to_theta(phi), atol=1e-12)
+    np.testing.assert_allclose(pp._to_phi(model, theta[7]), phi[7], atol=1e-9)
+    # With the Gaussian latent prior the potential is eq. 5 in (δ, x), i.e. PosePrior(variance_weight=0) at θ.
+    reference = PosePrior(bundle.prior, model.params, 0.0).logp_batch(theta)
+    potential = pp._prior_potential(model, phi)
+    np.testing.assert_allclose(potential - potential[0], reference - reference[0], atol=1e-8)
+
+
+def test_kde_latent_density_is_normalised(golf):
+    bundle, obs, _ = golf
+    model = pp.init(bundle, obs, config=config()).model
+    sample, log_density = model.latent_kde
+    lo, hi = bundle.prior.X.min(0) - 1.0, bundle.prior.X.max(0) + 1.0
+    g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 400), np.linspace(lo[1], hi[1], 400)), -1).reshape(-1, 2)
+    cell = np.prod((hi - lo) / 399)
+    assert np.exp(log_density(g)).sum() * cell == pytest.approx(1.0, abs=0.01)
+    draws = sample(20000, np.random.default_rng(1))
+    np.testing.assert_allclose(draws.mean(0), bundle.prior.X.mean(0), atol=0.03)
+
+
+def test_mixture_proposal_weights_are_correct_importance_weights(golf):
+    """E_q[exp(correction) h] = E_dyn[h]: the MAP-guided mixture (with the latent jumps) reweights to the
+    dynamics for every ancestor, whichever component a particle came from."""
+    bundle, obs, _ = golf
+    model = pp.init(bundle, obs, config=config(latent_jump=0.2)).model
+    n = 100_000
+    sl = model.params.slices
+    ancestor = np.zeros(model.params.size)
+    ancestor[sl["G"]] = model.root_init
+    ancestor[sl["x"]] = bundle.prior.X[3]
+    previous = ancestor.copy()
+    previous[sl["x"]] -= 0.05
+    guide = ancestor.copy()
+    guide[sl["G"]] += 1.5 * model.sigma[sl["G"]]
+    guide[sl["x"]] += 0.1
+    particles = np.broadcast_to(ancestor, (n, ancestor.size)).copy()
+    prev = np.broadcast_to(previous, (n, ancestor.size)).copy()
+    dyn = pp._dynamics_proposal(model, 5, None, 0.0)(particles, prev, np.random.default_rng(2))
+    mixed, correction = pp._dynamics_proposal(model, 5, guide, 0.3)(particles, prev, np.random.default_rng(3))
+    w = np.exp(correction)
+    assert w.mean() == pytest.approx(1.0, abs=0.02)
+    gx = np.r_[np.arange(6), np.arange(model.params.size)[sl["x"]]]
+    for col in gx:
+        scale = dyn[:, col].std()
+        assert np.average(mixed[:, col], weights=w) == pytest.approx(dyn[:, col].mean(), abs=0.03 * scale)
+        assert np.sqrt(np.cov(mixed[:, col], aweights=w)) == pytest.approx(scale, rel=0.05)
+    # Without the correction the guided particles bias the proposal towards the guide.
+    assert abs(mixed[:, 0].mean() - dyn[:, 0].mean()) > 0.2 * dyn[:, 0].std()
+
+
+def test_first_frame_weights_reweight_to_the_broad_distribution(golf):
+    """Frame 0: exp(correction) · N(δ; 0, I) · KDE(x) is the weight that turns the guided mixture into
+    the broad distribution p0(G) N(δ; 0, I) KDE(x)."""
+    bundle, obs, _ = golf
+    model = pp.init(bundle, obs, config=config()).model
+    sl = model.params.slices
+    n = 100_000
+    guide = np.zeros(model.params.size)
+    guide[sl["G"]] = model.root_init + 0.1
+    guide[sl["x"]] = bundle.prior.X[5]
+    phi, correction = pp._first_proposal(model, guide)(np.zeros((n, model.params.size)), None,
+                                                       np.random.default_rng(4))
+    D = model.params.sizes[1]
+    log_w = correction - 0.5 * np.sum(phi[:, sl["y"]] ** 2, 1) - 0.5 * D * np.log(2 * np.pi) \
+        + model.latent_kde[1](phi[:, sl["x"]])
+    w = np.exp(log_w)
+    assert w.mean() == pytest.approx(1.0, abs=0.03)
+    np.testing.assert_allclose(np.average(phi[:, sl["G"]], weights=w, axis=0), model.root_init,
+                               atol=0.03 * max(model.config.init_sigma_G))
+    np.testing.assert_allclose(np.average(phi[:, sl["x"]], weights=w, axis=0), bundle.prior.X.mean(0), atol=0.05)
+
+
+def test_outputs_follow_the_result_spec(golf, golf_result, tmp_path):
+    bundle, obs, truth = golf
+    r = golf_result
+    T, J = obs.uv.shape[0], len(bundle.skeleton.names)
+    assert r.backend == "pf" and r.prior == "sgplvm"
+    assert r.joints3d.shape == r.joints3d_q05.shape == r.joints3d_q95.shape == (T, J, 3)
+    assert r.latent.shape == (T, 2) and r.pose.shape == (T, bundle.training_poses.shape[1])
+    assert r.root.shape == (T, 6) and r.log_posterior.shape == (T,) and np.all(np.isfinite(r.log_posterior))
+    assert np.all(r.runtime_s > 0)
+    assert r.extras["ess"].shape == (T,) and np.all((r.extras["ess"] >= 1 - 1e-9) & (r.extras["ess"] <= 300 + 1e-9))
+    assert r.extras["resampled"].dtype == bool and r.extras["resampled"].shape == (T,)
+    assert r.extras["samples3d"].shape == (T, 100, J, 3)
+    assert r.extras["missing_frames"].size == 0
+    assert np.all(r.joints3d_q05 <= r.joints3d_q95)
+    # The mean lies within the particle cloud: inside [q05, q95] for the large majority of coordinates.
+    inside = (r.joints3d >= r.joints3d_q05 - 1e-9) & (r.joints3d <= r.joints3d_q95 + 1e-9)
+    assert inside.mean() > 0.9
+    # root = root_pose_from_channels of the mean G, consistent with the root joint's mean position.
+    np.testing.assert_allclose(r.root[:, :3], r.joints3d[:, 0], atol=0.02)
+    # Samples are draws of the same distribution: their spread brackets the interval.
+    assert np.all(np.abs(r.extras["samples3d"].mean(1) - r.joints3d) < 0.05)
+    path = r.save(tmp_path / "pf.npz")
+    back = load_result(path)
+    np.testing.assert_array_equal(back.joints3d_q95, r.joints3d_q95)
+    np.testing.assert_array_equal(back.extras["resampled"], r.extras["resampled"])
+    m = evaluate(truth, r)
+    assert m["mpjpe_mm"] < 120 and 0 <= m["coverage_90"] <= 1
+
+
+def test_reproducible_from_a_seed_and_global_rng_untouched(golf, golf_result):
+    bundle, obs, _ = golf
+    np.random.seed(1234)
+    before = np.random.get_state()
+    again = pp.track(bundle, obs, rng=5, n_particles=300, config=config())
+    after = np.random.get_state()
+    assert before[0] == after[0] and np.array_equal(before[1], after[1]) and before[2:] == after[2:]
+    np.testing.assert_array_equal(again.joints3d, golf_result.joints3d)
+    np.testing.assert_array_equal(again.extras["ess"], golf_result.extras["ess"])
+    np.testing.assert_array_equal(again.extras["samples3d"], golf_result.extras["samples3d"])
+    other = pp.track(bundle, obs, rng=6, n_particles=300, config=config())
+    assert not np.allclose(other.joints3d, golf_result.joints3d)
+
+
+def test_missing_frames_are_propagated_and_flagged(golf):
+    bundle, obs, _ = golf
+    missing = dataclasses.replace(obs, uv=obs.uv.copy(), confidence=obs.confidence.copy())
+    missing.uv[[0, 5, 6]] = np.nan
+    missing.confidence[[0, 5, 6]] = 0.0
+    r = pp.track(bundle, missing, rng=5, n_particles=300, config=config())
+    np.testing.assert_array_equal(r.extras["missing_frames"], [0, 5, 6])
+    assert np.all(np.isfinite(r.joints3d)) and np.all(np.isfinite(r.joints3d_q95))
+    width = (r.joints3d_q95 - r.joints3d_q05).mean(axis=(1, 2))
+    # No image: the uncertainty grows through the gap and shrinks again once keypoints return.
+    assert width[6] > width[4] and width[8] < width[6]
+    assert width[0] > width[2]
+
+
+def test_more_particles_are_not_worse(golf):
+    """Mean MPJPE over seeds with 1000 particles is no worse than with 100, beyond the seed noise."""
+    bundle, obs, truth = golf
+    errors = {n: [evaluate(truth, pp.track(bundle, obs, rng=s, n_particles=n, config=config(n_samples=0)))["mpjpe_mm"]
+                  for s in range(4)] for n in (100, 1000)}
+    few, many = np.array(errors[100]), np.array(errors[1000])
+    noise = np.sqrt(few.var(ddof=1) / few.size + many.var(ddof=1) / many.size)
+    assert many.mean() <= few.mean() + 2 * noise + 1.0, errors
+
+
+def test_without_prior(golf):
+    bundle, obs, _ = golf
+    r = pp.track(bundle, obs, use_prior=False, rng=0, n_particles=200, config=config())
+    assert r.prior == "none" and r.latent is None and r.pose.shape[1] == bundle.training_poses.shape[1]
+    assert np.all(np.isfinite(r.joints3d))
+
+
+def test_bad_input(golf):
+    bundle, obs, _ = golf
+    with pytest.raises(InputError, match="n_particles"):
+        pp.PFConfig(n_particles=0)
+    with pytest.raises(InputError, match="map_fraction"):
+        pp.PFConfig(map_fraction=1.5)
+    with pytest.raises(InputError, match="resampling method"):
+        pp.PFConfig(method="bogus")
+    state = pp.init(bundle, obs, config=config(n_particles=50))
+    with pytest.raises(InputError, match="expected uv"):
+        pp.step(state, obs.uv[0, :3], obs.confidence[0])
+    with pytest.raises(InputError, match="init"):
+        pp.track(bundle, dataclasses.replace(obs, init=None), n_particles=50)
+
+
+def test_map_guided_proposal_runs(golf):
+    bundle, obs, _ = golf
+    short = dataclasses.replace(obs, uv=obs.uv[:5], confidence=obs.confidence[:5])
+    r = pp.track(bundle, short, rng=0, n_particles=200, config=config(map_fraction=0.2))
+    assert np.all(np.isfinite(r.joints3d)) and r.extras["ess"].min() >= 1.0
+
+
+def test_resampling_goes_through_the_seeded_wrapper(golf, monkeypatch):
+    bundle, obs, _ = golf
+    calls = []
+    original = particle.resample
+
+    def spy(weights, method="systematic", rng=None):
+        calls.append(method)
+        return original(weights, method, rng)
+
+    monkeypatch.setattr(particle, "resample", spy)
+    short = dataclasses.replace(obs, uv=obs.uv[:4], confidence=obs.confidence[:4])
+    pp.track(bundle, short, rng=0, n_particles=100, config=config(method="stratified", n_samples=0))
+    assert "stratified" in calls
+
+
+def test_cli_track_pf_end_to_end(tmp_path, capsys):
+    bvh = resource_path("synthetic_golf.bvh")
+    model, obs, truth, out = (tmp_path / n for n in ("m.npz", "o.json", "t.npz", "r.npz"))
+    assert main(["train", "--bvh", str(bvh), "--poses", "20", "--out", str(model)]) == 0
+    assert main(["simulate", "--bvh", str(bvh), "--frames", "82:102", "--keypoints", ",".join(KEYPOINTS),
+                 "--out", str(obs), "--truth", str(truth)]) == 0
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "pf",
+                 "--particles", "200", "--seed", "3", "--quiet", "--out", str(out)]) == 0
+    capsys.readouterr()
+    r = load_result(out)
+    assert r.backend == "pf" and r.joints3d_q05 is not None and r.extras["ess"].shape == (r.n_frames,)
+    assert main(["evaluate", "--truth", str(truth), "--result", str(out)]) == 0
+    assert "coverage_90" in capsys.readouterr().out
