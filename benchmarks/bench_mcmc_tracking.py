@@ -31,18 +31,18 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from sgprob.inference import pose_mcmc as pm  # noqa: E402
-from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat  # noqa: E402
-from sgprob.observations import simulate  # noqa: E402
-from sgprob.results import evaluate  # noqa: E402
-from sgprob.training import train_prior  # noqa: E402
+from sgprob.inference import pose_mcmc as pm
+from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
+from sgprob.observations import simulate
+from sgprob.results import evaluate
+from sgprob.training import train_prior
 
 GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
@@ -109,7 +109,7 @@ def part_cost(args) -> dict:
 
 
 def part_jobs(args) -> dict:
-    bundle, obs, truth = golf(args.frames)
+    bundle, obs, _ = golf(args.frames)
     walls = {}
     results = {}
     for n in (1, 2):

@@ -4,8 +4,8 @@
    swing that sgprob ships (:mod:`sgprob.synthetic`); the report says which.
 2. Prior: an SGPLVM learned from 35 poses of the swing (frames 80–400, as in the paper), and a PCA prior
    of the same latent dimension for comparison.
-3. Observations: the held-out frames in between the training poses (82, 86, …), projected into a face-on
-   camera with σ = 3 px noise, the paper's seven keypoints (knees, ankles, head, hands).
+3. Observations: frames 82, 86, … at 30 fps, a sampling of the swing other than the training poses' (a few
+   of these frames coincide with training frames), projected into a face-on camera with σ = 3 px noise, the paper's seven keypoints (knees, ankles, head, hands).
 4. Tracking with the three backends (MAP, MCMC, particle filter), scored against the ground truth.
 5. Report: ``metrics.json``, ``latent.png`` (paper Fig. 2), ``tracking.mp4`` and ``tracking.png``
    (volumetric rendering over the observations, with posterior samples), ``uncertainty.png`` and
@@ -24,7 +24,7 @@ from sgprob.errors import DataNotFoundError
 GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 TRAIN_FRAMES = (80, 400)
 TRAIN_POSES = 35
-TEST_START = 82  # in between the training poses: 80 + 4k are neighbours of the training frames
+TEST_START = 82  # 30 fps from frame 82: a sampling of the swing other than the training poses'
 
 
 @dataclass(frozen=True)

@@ -34,14 +34,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sgprob.errors import InputError, SgprobError  # noqa: E402
-from sgprob.plots import plot_uncertainty, result_arrays  # noqa: E402
+from sgprob.errors import InputError, SgprobError
+from sgprob.plots import plot_uncertainty, result_arrays
 
 __all__ = ["diagnose", "main"]
 

@@ -1,6 +1,6 @@
 """Figures: the latent-space map of a pose prior (paper Fig. 2) and per-frame posterior bands.
 
-Both functions draw with matplotlib on the Agg backend (no screen needed) and either draw into
+Both functions draw with matplotlib (on a machine without a screen it falls back to Agg) into
 an ``ax`` the caller gives or create a figure; with ``out=`` they save it (PNG, PDF, SVG, ...).
 """
 
@@ -12,13 +12,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sgprob.errors import InputError  # noqa: E402
+from sgprob.errors import InputError
 
 __all__ = ["LatentMap", "latent_map", "plot_latent", "plot_uncertainty", "result_arrays"]
 

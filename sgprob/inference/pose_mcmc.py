@@ -35,7 +35,8 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import ClassVar
 
 import emcee
 import numpy as np
@@ -53,18 +54,18 @@ from sgprob.inference import mcmc
 from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
 
 __all__ = [
-    "McmcConfig",
+    "CalibrationResult",
+    "FastFramePosterior",
     "FrameSamples",
     "GaussianBlockPrior",
-    "FastFramePosterior",
+    "McmcConfig",
     "StudentIndependenceMove",
+    "calibrate",
+    "calibration_quantities",
     "delta_density",
     "frame_posterior",
     "laplace",
     "sample_frame",
-    "CalibrationResult",
-    "calibrate",
-    "calibration_quantities",
     "track",
 ]
 
@@ -159,7 +160,7 @@ class _ColumnKinematics:
     batch instead of stacked 3x3 matrix products.
     """
 
-    _OTHER = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
+    _OTHER: ClassVar[dict] = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
 
     def __init__(self, skeleton, keypoints):
         parents = np.asarray(skeleton.parents)
