@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -29,15 +30,25 @@ TEST_START = 82  # 30 fps from frame 82: a sampling of the swing other than the 
 
 @dataclass(frozen=True)
 class DemoSettings:
-    """How much work the demo does; ``quick`` is the reduced version the tests run."""
+    """How much work the demo does; ``quick`` is the reduced version the tests run.
+
+    MAP tracks the whole test sequence; MCMC (tens of seconds per frame at its default run length, see
+    BENCHMARKS.md) and the particle filter track its first ``sampled_frames`` frames.
+    """
 
     test_stop: int
+    sampled_frames: int
     particles: int
-    backends: tuple[str, ...] = ("map", "mcmc", "pf")
+    mcmc_config: object = None
 
     @classmethod
     def choose(cls, quick: bool) -> DemoSettings:
-        return cls(test_stop=TEST_START + 4 * 12, particles=200) if quick else cls(test_stop=402, particles=1000)
+        if not quick:
+            return cls(test_stop=402, sampled_frames=6, particles=1000)
+        from sgprob.inference.pose_mcmc import McmcConfig
+
+        short_chains = McmcConfig(min_steps=60, max_steps=120, check_every=30, pilot_steps=20, n_store=50)
+        return cls(test_stop=TEST_START + 4 * 6, sampled_frames=3, particles=200, mcmc_config=short_chains)
 
 
 @dataclass(frozen=True)
@@ -91,48 +102,67 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
     write_observations(observations, out / "observations.json")
     truth.save(out / "truth.npz")
 
-    runs = [("sgplvm", backend) for backend in settings.backends] + [("pca", "map")]
+    window = observations.first_frames(settings.sampled_frames)
+    window_truth = _first_frames(truth, settings.sampled_frames)
+    runs = [  # (prior, backend, observations, truth, backend settings)
+        ("sgplvm", "map", observations, truth, None),
+        ("pca", "map", observations, truth, None),
+        ("sgplvm", "mcmc", window, window_truth, settings.mcmc_config),
+        ("sgplvm", "pf", window, window_truth, None),
+    ]
     metrics: dict[str, dict] = {}
     results = {}
-    for kind, backend in runs:
+    for kind, backend, obs, true, config in runs:
         started = time.perf_counter()
-        result = track(priors[kind], observations, backend=backend, rng=rng, progress=progress,
-                       particles=settings.particles)
+        result = track(priors[kind], obs, backend=backend, rng=rng, progress=progress,
+                       particles=settings.particles, config=config)
         name = f"{backend}_{kind}"
         result.save(out / f"result_{name}.npz")
-        metrics[name] = evaluate(truth, result) | {"seconds": time.perf_counter() - started}
+        metrics[name] = evaluate(true, result) | {"seconds": time.perf_counter() - started,
+                                                   "frames_tracked": obs.n_frames}
         results[name] = result
 
-    shown = results.get("mcmc_sgplvm") or results["map_sgplvm"]
-    render_video(priors["sgplvm"].skeleton, observations.camera, shown, observations=observations,
+    skeleton = priors["sgplvm"].skeleton
+    render_video(skeleton, observations.camera, results["map_sgplvm"], observations=observations,
                  out=out / "tracking.mp4", style="volumetric")
-    render_video(priors["sgplvm"].skeleton, observations.camera, shown, observations=observations,
+    render_video(skeleton, observations.camera, results["mcmc_sgplvm"], observations=window,
                  out=out / "tracking.png", style="volumetric")
-    plot_uncertainty(shown, truth=truth, out=out / "uncertainty.png")
+    plot_uncertainty(results["mcmc_sgplvm"], truth=window_truth, out=out / "uncertainty.png")
 
     (out / "metrics.json").write_text(json.dumps({"source": source, "runs": metrics}, indent=2) + "\n")
     index = out / "report.md"
-    index.write_text(_report_text(source, observations, metrics))
+    index.write_text(_report_text(source, observations, settings, metrics))
     return DemoReport(out, index, source, metrics)
 
 
-def _report_text(source: str, observations, metrics: dict) -> str:
+def _first_frames(truth, n: int):
+    """The first ``n`` frames of a truth result written by :func:`~sgprob.observations.simulate`."""
+    per_frame = ("joints3d", "root", "pose")
+    fields = {name: getattr(truth, name)[:n] for name in per_frame if getattr(truth, name) is not None}
+    extras = {key: value[:n] for key, value in truth.extras.items()}  # channels (T, C), frame_index (T,)
+    return dataclasses.replace(truth, extras=extras, **fields)
+
+
+def _report_text(source: str, observations, settings: DemoSettings, metrics: dict) -> str:
     lines = [
         "# sgprob demo",
         "",
         f"Motion: {source}. Prior learned from {TRAIN_POSES} poses of frames {TRAIN_FRAMES[0]}–{TRAIN_FRAMES[1]};",
-        f"tracked {observations.n_frames} held-out frames at {observations.fps:g} fps from "
+        f"tracked {observations.n_frames} frames (from frame {TEST_START}, every 4th) at {observations.fps:g} fps from "
         f"{len(observations.keypoints)} keypoints ({', '.join(observations.keypoints)}) with 3 px noise.",
+        f"MAP tracks every frame; MCMC and the particle filter the first {settings.sampled_frames}"
+        + (" (quick mode: short chains, not converged)." if settings.mcmc_config is not None else "."),
         "",
-        "| run | MPJPE (mm) | root-relative (mm) | worst frame (mm) | 90% coverage | interval width (mm) | s/frame |",
-        "|---|---|---|---|---|---|---|",
+        "| run | frames | MPJPE (mm) | root-relative (mm) | worst frame (mm) | 90% coverage | interval width (mm) "
+        "| s/frame |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, m in metrics.items():
         coverage = f"{m['coverage_90']:.2f}" if "coverage_90" in m else "–"
         width = f"{m['mean_interval_width_mm']:.0f}" if "mean_interval_width_mm" in m else "–"
         lines.append(
-            f"| {name} | {m['mpjpe_mm']:.1f} | {m['root_relative_mpjpe_mm']:.1f} | {m['worst_frame_mpjpe_mm']:.1f} "
-            f"| {coverage} | {width} | {m['seconds'] / observations.n_frames:.3f} |"
+            f"| {name} | {m['frames_tracked']} | {m['mpjpe_mm']:.1f} | {m['root_relative_mpjpe_mm']:.1f} | {m['worst_frame_mpjpe_mm']:.1f} "
+            f"| {coverage} | {width} | {m['seconds'] / m['frames_tracked']:.3f} |"
         )
     lines += [
         "",
@@ -142,6 +172,7 @@ def _report_text(source: str, observations, metrics: dict) -> str:
         "",
         "![uncertainty](uncertainty.png)",
         "",
+        "The strip shows the MCMC posterior (faint samples); the video the MAP track of every frame.",
         "Video: [tracking.mp4](tracking.mp4). Metrics: [metrics.json](metrics.json).",
         "",
     ]

@@ -8,6 +8,8 @@ known ground truth.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -114,6 +116,12 @@ class Observations:
     def missing(self) -> np.ndarray:
         """(T, K) bool, True where a keypoint is missing."""
         return self.confidence == 0
+
+    def first_frames(self, n: int) -> Observations:
+        """The first ``n`` frames (``init`` still describes frame 0)."""
+        if not 1 <= n:
+            raise InputError(f"need at least one frame, got {n}")
+        return dataclasses.replace(self, uv=self.uv[:n], confidence=self.confidence[:n])
 
 
 # ---------------------------------------------------------------------------------------- reading

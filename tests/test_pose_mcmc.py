@@ -19,7 +19,7 @@ from sgprob.resources_path import resource_path
 from sgprob.training import train_prior
 
 KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
-FAST = pm.McmcConfig(min_steps=100, check_every=50, n_store=50, n_summary=500)
+FAST = pm.McmcConfig(min_steps=100, check_every=50, max_steps=400, n_store=50, n_summary=500)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,13 @@ def bundle(motion):
 
 @pytest.fixture(scope="module")
 def observed(motion, bundle):
-    return simulate(motion, KEYPOINTS, start=2, stop=2 + 4 * 6, step=4, layout=bundle.layout, rng=3)
+    return simulate(motion, KEYPOINTS, start=2, stop=2 + 4 * 4, step=4, layout=bundle.layout, rng=3)
+
+
+@pytest.fixture(scope="module")
+def frame(bundle, observed):
+    """(model, posterior, MAP θ) of frame 2, after the MAP pass over frames 0-2."""
+    return _frame(bundle, observed)
 
 
 def _frame(bundle, observed, t=2):
@@ -48,8 +54,8 @@ def _frame(bundle, observed, t=2):
     return state.model, posterior, state.estimate.theta
 
 
-def test_fast_posterior_equals_frame_posterior(bundle, observed):
-    _, posterior, theta = _frame(bundle, observed)
+def test_fast_posterior_equals_frame_posterior(frame):
+    _, posterior, theta = frame
     fast = pm.FastFramePosterior(posterior)
     rng = np.random.default_rng(0)
     thetas = theta + 0.2 * rng.standard_normal((40, posterior.dim))
@@ -73,8 +79,8 @@ def test_fast_kinematics_with_pre_rotations_and_translations(motion):
     np.testing.assert_allclose(kin.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
 
 
-def test_delta_density_jacobian_and_gradient(bundle, observed):
-    model, posterior, theta = _frame(bundle, observed)
+def test_delta_density_jacobian_and_gradient(frame):
+    model, posterior, theta = frame
     dens = pm.delta_density(posterior, model.prior, model.params)
     phi = dens.to_u(theta) + 0.05 * np.random.default_rng(2).standard_normal(posterior.dim)
     # log|det dθ/dφ| against a finite-difference Jacobian of the map.
@@ -189,15 +195,16 @@ def test_track_end_to_end(bundle, observed, tmp_path):
 
 def test_n_jobs_does_not_change_the_result(bundle, observed):
     obs, _ = observed
-    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:3], obs.confidence[:3], obs.init)
+    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[1:3], obs.confidence[1:3],
+                      obs.init)
     one = pm.track(bundle, short, rng=7, n_jobs=1, config=FAST)
     two = pm.track(bundle, short, rng=7, n_jobs=2, config=FAST)
     np.testing.assert_array_equal(one.joints3d, two.joints3d)
     np.testing.assert_array_equal(one.extras["samples3d"], two.extras["samples3d"])
 
 
-def test_arviz_export(bundle, observed):
-    model, posterior, theta = _frame(bundle, observed, t=1)
+def test_arviz_export(frame):
+    model, posterior, theta = frame
     fs = pm.sample_frame(posterior, theta, model.prior, model.params, FAST, rng=0, keep_result=True)
     idata = mcmc.to_inference_data(fs.result)
     assert idata.posterior["theta"].shape[0] == fs.result.chain.shape[0]
@@ -205,7 +212,7 @@ def test_arviz_export(bundle, observed):
 
 def test_no_prior_track_runs(bundle, observed):
     obs, _ = observed
-    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:3], obs.confidence[:3], obs.init)
+    short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[:2], obs.confidence[:2], obs.init)
     result = pm.track(bundle, short, use_prior=False, rng=0, config=FAST)
     assert result.prior == "none" and result.latent is None and np.all(np.isfinite(result.joints3d))
     assert "samples_latent" not in result.extras
