@@ -50,7 +50,7 @@ def _frame(bundle, observed, t=2):
     for i in range(t + 1):
         history = state.history
         state = map_backend.step(state, obs.uv[i], obs.confidence[i])
-    posterior = pm.frame_posterior(state.model, obs.uv[t], obs.confidence[t], history)
+    posterior = map_backend.frame_posterior(state.model, obs.uv[t], obs.confidence[t], history, variance_weight=1.0)
     return state.model, posterior, state.estimate.theta
 
 

@@ -231,10 +231,31 @@ def _pack(model: MapModel, G, y, x) -> np.ndarray:
     return model.params.pack(G=G, y=y, x=x)
 
 
-def _likelihood(model: MapModel, uv, confidence) -> ReprojectionLikelihood:
-    return ReprojectionLikelihood(model.skeleton, model.layout, model.camera, model.keypoint_indices, uv,
-                                  confidence, sigma=model.config.sigma_px, robust=model.config.robust,
-                                  params=model.params)
+def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight: float | None = None,
+                    extra_components=()) -> FramePosterior:
+    """The posterior of one frame (eqs. 8-9) for ``uv (K, 2)``, ``confidence (K,)``.
+
+    Components, in this order: the reprojection likelihood, the pose prior (when the model has one;
+    ``variance_weight`` defaults to the config's), the dynamics, then ``extra_components``. ``history``
+    holds the previous frames' θ: two give the second-order dynamics, one the looser zero-velocity
+    dynamics of frame 1, none no dynamics. The MCMC backend samples exactly this density.
+    """
+    cfg = model.config
+    weight = cfg.variance_weight if variance_weight is None else variance_weight
+    components = [ReprojectionLikelihood(model.skeleton, model.layout, model.camera, model.keypoint_indices, uv,
+                                         confidence, sigma=cfg.sigma_px, robust=cfg.robust, params=model.params)]
+    if model.prior is not None:
+        components.append(PosePrior(model.prior, model.params, weight))
+    history = tuple(history)
+    if len(history) >= 2:
+        components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
+                                              model.params, cfg.damping_G, cfg.damping_y))
+    elif len(history) == 1:
+        s = cfg.first_frame_sigma_scale
+        components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
+                                              model.params))
+    components.extend(extra_components)
+    return FramePosterior(components)
 
 
 def _maximise(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, float, int]:
@@ -344,19 +365,9 @@ def step(state: MapState, uv, confidence) -> MapState:
     if uv.shape != (K, 2) or confidence.shape != (K,):
         raise InputError(f"frame {state.t}: expected uv ({K}, 2) and confidence ({K},), "
                          f"got {uv.shape} and {confidence.shape}")
-    likelihood = _likelihood(model, uv, confidence)
-    components = [likelihood]
-    if model.prior is not None:
-        components.append(PosePrior(model.prior, model.params, cfg.variance_weight))
     history = state.history
-    if len(history) >= 2:
-        components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
-                                              model.params, cfg.damping_G, cfg.damping_y))
-    elif len(history) == 1:
-        s = cfg.first_frame_sigma_scale
-        components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
-                                              model.params))
-    posterior = FramePosterior(components)
+    posterior = frame_posterior(model, uv, confidence, history)
+    likelihood, components = posterior.components[0], posterior.components
     missing = likelihood.n_visible == 0
 
     if missing:

@@ -63,7 +63,6 @@ __all__ = [
     "calibrate",
     "calibration_quantities",
     "delta_density",
-    "frame_posterior",
     "laplace",
     "sample_frame",
     "track",
@@ -359,32 +358,6 @@ class StudentIndependenceMove(emcee.moves.MHMove):
 
 
 # ---------------------------------------------------------------------------------------- one frame
-def frame_posterior(model: map_backend.MapModel, uv, confidence, history=(), variance_weight: float = 1.0,
-                    extra_components=()) -> FramePosterior:
-    """The frame posterior of :func:`sgprob.inference.map.step` for ``uv (K, 2)``, ``confidence (K,)``.
-
-    ``history``: the previous one or two frames' θ (the MAP estimates), as in ``map.step``: two give the
-    second-order dynamics, one the looser zero-velocity dynamics of frame 1, none no dynamics.
-    ``extra_components``: further LogDensity terms over θ (e.g. a :class:`GaussianBlockPrior`).
-    """
-    cfg = model.config
-    lik = ReprojectionLikelihood(model.skeleton, model.layout, model.camera, model.keypoint_indices, uv,
-                                 confidence, sigma=cfg.sigma_px, robust=cfg.robust, params=model.params)
-    components = [lik]
-    if model.prior is not None:
-        components.append(PosePrior(model.prior, model.params, variance_weight))
-    history = tuple(history)
-    if len(history) >= 2:
-        components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
-                                              model.params, cfg.damping_G, cfg.damping_y))
-    elif len(history) == 1:
-        s = cfg.first_frame_sigma_scale
-        components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
-                                              model.params))
-    components.extend(extra_components)
-    return FramePosterior(components)
-
-
 @dataclass
 class FrameSamples:
     """Posterior draws of one frame and the sampler's diagnostics.
@@ -513,7 +486,8 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
     """Sample one frame and reduce the draws to what the result file needs (runs in a worker)."""
     with _single_blas_thread():
         model, cfg = job.model, job.config
-        posterior = frame_posterior(model, job.uv, job.confidence, job.history, cfg.variance_weight, job.extra)
+        posterior = map_backend.frame_posterior(model, job.uv, job.confidence, job.history, cfg.variance_weight,
+                                                job.extra)
         fs = sample_frame(posterior, job.theta_map, model.prior, model.params, cfg, rng)
         S = len(fs.theta)
         summary_idx = rng.choice(S, size=min(S, cfg.n_summary), replace=False) if S > cfg.n_summary else np.arange(S)
