@@ -16,6 +16,7 @@ respect to the whole of ``θ`` (zeros for blocks a component does not depend on)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import numpy as np
 
@@ -73,6 +74,84 @@ def _skew(axis: int) -> np.ndarray:
     k[[2, 0, 1], [1, 2, 0]] = e
     k[[1, 2, 0], [2, 0, 1]] = -e
     return k
+
+
+class _ColumnKinematics:
+    """Keypoint positions of a batch of channel vectors, ``(B, C) -> (B, K, 3)`` (no Jacobian).
+
+    The batched value of the image term, evaluated for every walker or particle, uses this.
+
+    The same kinematics as the skeleton (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``M_j = R_{a1} R_{a2} …``,
+    ``p_j = p_parent + (R_j | R_parent) · offset_j``), restricted to the keypoints and their ancestors.
+    Rotations are kept as three column arrays ``(B, 3)``; right-multiplying by an elementary rotation
+    about axis a only mixes the other two columns, so a joint costs a dozen vector operations over the
+    batch instead of stacked 3x3 matrix products.
+    """
+
+    _OTHER: ClassVar[dict] = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
+
+    def __init__(self, skeleton, keypoints):
+        parents = np.asarray(skeleton.parents)
+        keep: set[int] = set()
+        for k in np.asarray(keypoints):
+            j = int(k)
+            while j >= 0 and j not in keep:
+                keep.add(j)
+                j = int(parents[j])
+        self.joints = sorted(keep)                      # topological: parents first
+        self.parent = {j: int(parents[j]) for j in self.joints}
+        self.offsets = np.asarray(skeleton.offsets, dtype=float)
+        self.own = np.asarray(skeleton.offset_in_own_frame, dtype=bool)
+        pre = np.asarray(skeleton.pre_rotation, dtype=float)
+        self.pre = {j: (None if np.allclose(pre[j], np.eye(3), atol=0, rtol=0) else pre[j]) for j in self.joints}
+        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
+        self.rot = {j: [(kinds[(j, "r" + a)], "xyz".index(a)) for a in skeleton.rotation_order[j]]
+                    for j in self.joints}
+        self.trans = {j: [(ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
+                          if c.joint == j and c.kind[0] == "t"] for j in self.joints}
+        self.keypoints = [int(k) for k in np.asarray(keypoints)]
+        # Rotation channels in evaluation order; _slots[j] = [(row in that list, axis), ...].
+        self._rot_channels = np.array([ci for j in self.joints for ci, _ in self.rot[j]], dtype=int)
+        self._slots, row = {}, 0
+        for j in self.joints:
+            self._slots[j] = [(row + k, axis) for k, (_, axis) in enumerate(self.rot[j])]
+            row += len(self.rot[j])
+
+    @staticmethod
+    def _times(cols, M):
+        """Columns of ``R · M`` for a constant 3x3 M."""
+        return [cols[0] * M[0, j] + cols[1] * M[1, j] + cols[2] * M[2, j] for j in range(3)]
+
+    def positions(self, ch: np.ndarray) -> np.ndarray:
+        B = ch.shape[0]
+        # One cos/sin call for every rotation channel; constants stay (1, 3) rows that broadcast.
+        angles = ch[:, self._rot_channels]
+        cos, sin = np.cos(angles).T[:, :, None], np.sin(angles).T[:, :, None]
+        identity = [np.eye(3)[i][None] for i in range(3)]
+        rot: dict[int, list] = {}
+        pos: dict[int, np.ndarray] = {}
+        for j in self.joints:
+            p = self.parent[j]
+            parent_cols = rot[p] if p >= 0 else identity
+            cols = list(parent_cols) if self.pre[j] is None else self._times(parent_cols, self.pre[j])
+            for slot, axis in self._slots[j]:
+                c, s = cos[slot], sin[slot]
+                a, b = self._OTHER[axis]
+                cols[a], cols[b] = c * cols[a] + s * cols[b], c * cols[b] - s * cols[a]
+            if self.pre[j] is not None:
+                cols = self._times(cols, self.pre[j].T)
+            rot[j] = cols
+            vec = self.offsets[j][None]
+            if self.trans[j]:
+                vec = np.repeat(vec, B, axis=0)
+                for ci, axis in self.trans[j]:
+                    vec[:, axis] += ch[:, ci]
+            if p < 0:
+                pos[j] = np.broadcast_to(vec, (B, 3))   # a root's offset is in world coordinates
+                continue
+            frame = cols if self.own[j] else parent_cols
+            pos[j] = pos[p] + frame[0] * vec[:, 0:1] + frame[1] * vec[:, 1:2] + frame[2] * vec[:, 2:3]
+        return np.stack([np.broadcast_to(pos[k], (B, 3)) for k in self.keypoints], axis=1)
 
 
 class _KeypointKinematics:
@@ -146,8 +225,8 @@ class _KeypointKinematics:
         self.trans_mask = ancestors[:, self.trans_joint]
         self.n_out = len(chan)
 
-    def _run(self, ch: np.ndarray, want_jacobian: bool):
-        """ch (B, C) -> keypoint positions (B, K, 3) [and d/d channels (B, K, 3, n)]."""
+    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
         B, n_j = ch.shape[0], len(self.parent)
         padded = np.concatenate([ch, np.zeros((B, 1))], axis=1)
         angle = padded[:, self.slot_channel]                                           # (B, n_j, S)
@@ -174,8 +253,6 @@ class _KeypointKinematics:
             frame = np.where(self.own[level, None, None], rot[:, level], rot[:, par])
             pos[:, level] = pos[:, par] + np.einsum("bjac,bjc->bja", frame, vec[:, level])
         key_pos = pos[:, self.key_local]
-        if not want_jacobian:
-            return key_pos, None
         parent_rot = np.concatenate([np.broadcast_to(np.eye(3), (B, 1, 3, 3)), rot[:, self.parent[1:]]], axis=1)
         jac = np.zeros((B, len(self.key_local), 3, self.n_out))
         if len(self.rot_cols):
@@ -196,12 +273,6 @@ class _KeypointKinematics:
             col = np.take_along_axis(frame, self.trans_axis[None, :, None, None], axis=3)[..., 0]  # (B, n, 3)
             jac[..., self.trans_cols] = np.swapaxes(col[:, None] * self.trans_mask[None, :, :, None], -1, -2)
         return key_pos, jac
-
-    def positions(self, ch: np.ndarray) -> np.ndarray:
-        return self._run(ch, False)[0]
-
-    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self._run(ch, True)
 
 
 class PosePrior:
@@ -332,6 +403,7 @@ class ReprojectionLikelihood:
         self._base, self._chan = _channel_map(layout, 6, n_pose)
         self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
         self._kin = _KeypointKinematics(skeleton, self.joint_index, self._chan) if self.n_visible else None
+        self._positions = _ColumnKinematics(skeleton, self.joint_index) if self.n_visible else None
 
     def channels(self, thetas) -> np.ndarray:
         """``(…, C)`` skeleton channels of parameter vectors ``(…, dim)``."""
@@ -356,7 +428,7 @@ class ReprojectionLikelihood:
         thetas = _as_thetas(thetas, self.dim)
         if self.n_visible == 0:
             return np.zeros(len(thetas))
-        residual = self.uv - self.camera.project(self._kin.positions(self.channels(thetas)))
+        residual = self.uv - self.camera.project(self._positions.positions(self.channels(thetas)))
         value, _ = self._weights(np.sum(residual ** 2, axis=-1))
         return value.sum(axis=-1)
 
@@ -384,7 +456,7 @@ class ReprojectionLikelihood:
         theta = _as_theta(theta, self.dim)
         if self.n_visible == 0:
             return np.zeros((0, 2))
-        return self.uv - self.camera.project(self._kin.positions(self.channels(theta[None]))[0])
+        return self.uv - self.camera.project(self._positions.positions(self.channels(theta[None]))[0])
 
 
 def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01), floor_y: float = 0.01):

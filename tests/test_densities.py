@@ -12,6 +12,7 @@ from sgprob.densities import (
     PosePrior,
     ReprojectionLikelihood,
     SecondOrderDynamics,
+    _ColumnKinematics,
     _KeypointKinematics,
     dynamics_sigmas,
     frame_layout,
@@ -60,7 +61,7 @@ def test_keypoint_kinematics_match_the_skeleton(scene):
     ref_positions, ref_jac = skeleton.jacobian(ch)
     np.testing.assert_allclose(positions, ref_positions[:, kidx], atol=1e-12)
     np.testing.assert_allclose(jac, ref_jac[:, kidx][..., chan], atol=1e-12)
-    np.testing.assert_allclose(kin.positions(ch), positions, atol=0)
+    np.testing.assert_allclose(_ColumnKinematics(skeleton, kidx).positions(ch), positions, atol=1e-12)
 
 
 def test_reprojection_is_zero_at_truth_and_matches_hand_value(scene):

@@ -26,9 +26,8 @@ The pose prior is used with ``variance_weight = 1`` (eq. 5, the density of the g
 default; the MAP tracker maximises a tempered objective (``MapConfig.variance_weight = 0.5``) whose mode
 tracks better, but that is not the posterior of the model, and only the true posterior is calibrated.
 
-The batched log density is :class:`FastFramePosterior`: the same function as the FramePosterior (a test
-checks equality), with the keypoints' forward kinematics written as per-joint column updates vectorised
-over walkers (5-6x faster than the generic batched kinematics, whose cost is in small stacked matmuls).
+The batched log density is the FramePosterior's own ``logp_batch``, whose image term evaluates the keypoints'
+forward kinematics as per-joint column updates vectorised over walkers (``densities._ColumnKinematics``).
 """
 
 from __future__ import annotations
@@ -36,7 +35,6 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import emcee
 import numpy as np
@@ -55,7 +53,6 @@ from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thet
 
 __all__ = [
     "CalibrationResult",
-    "FastFramePosterior",
     "FrameSamples",
     "GaussianBlockPrior",
     "McmcConfig",
@@ -147,123 +144,6 @@ class GaussianBlockPrior:
         grad = np.zeros(self.dim)
         grad[self._sl] = -z / self.sd
         return -0.5 * float(z @ z), grad
-
-
-class _ColumnKinematics:
-    """Keypoint positions of a batch of channel vectors, ``(B, C) -> (B, K, 3)``.
-
-    The same kinematics as the skeleton (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``M_j = R_{a1} R_{a2} …``,
-    ``p_j = p_parent + (R_j | R_parent) · offset_j``), restricted to the keypoints and their ancestors.
-    Rotations are kept as three column arrays ``(B, 3)``; right-multiplying by an elementary rotation
-    about axis a only mixes the other two columns, so a joint costs a dozen vector operations over the
-    batch instead of stacked 3x3 matrix products.
-    """
-
-    _OTHER: ClassVar[dict] = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
-
-    def __init__(self, skeleton, keypoints):
-        parents = np.asarray(skeleton.parents)
-        keep: set[int] = set()
-        for k in np.asarray(keypoints):
-            j = int(k)
-            while j >= 0 and j not in keep:
-                keep.add(j)
-                j = int(parents[j])
-        self.joints = sorted(keep)                      # topological: parents first
-        self.parent = {j: int(parents[j]) for j in self.joints}
-        self.offsets = np.asarray(skeleton.offsets, dtype=float)
-        self.own = np.asarray(skeleton.offset_in_own_frame, dtype=bool)
-        pre = np.asarray(skeleton.pre_rotation, dtype=float)
-        self.pre = {j: (None if np.allclose(pre[j], np.eye(3), atol=0, rtol=0) else pre[j]) for j in self.joints}
-        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
-        self.rot = {j: [(kinds[(j, "r" + a)], "xyz".index(a)) for a in skeleton.rotation_order[j]]
-                    for j in self.joints}
-        self.trans = {j: [(ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
-                          if c.joint == j and c.kind[0] == "t"] for j in self.joints}
-        self.keypoints = [int(k) for k in np.asarray(keypoints)]
-        # Rotation channels in evaluation order; _slots[j] = [(row in that list, axis), ...].
-        self._rot_channels = np.array([ci for j in self.joints for ci, _ in self.rot[j]], dtype=int)
-        self._slots, row = {}, 0
-        for j in self.joints:
-            self._slots[j] = [(row + k, axis) for k, (_, axis) in enumerate(self.rot[j])]
-            row += len(self.rot[j])
-
-    @staticmethod
-    def _times(cols, M):
-        """Columns of ``R · M`` for a constant 3x3 M."""
-        return [cols[0] * M[0, j] + cols[1] * M[1, j] + cols[2] * M[2, j] for j in range(3)]
-
-    def positions(self, ch: np.ndarray) -> np.ndarray:
-        B = ch.shape[0]
-        # One cos/sin call for every rotation channel; constants stay (1, 3) rows that broadcast.
-        angles = ch[:, self._rot_channels]
-        cos, sin = np.cos(angles).T[:, :, None], np.sin(angles).T[:, :, None]
-        identity = [np.eye(3)[i][None] for i in range(3)]
-        rot: dict[int, list] = {}
-        pos: dict[int, np.ndarray] = {}
-        for j in self.joints:
-            p = self.parent[j]
-            parent_cols = rot[p] if p >= 0 else identity
-            cols = list(parent_cols) if self.pre[j] is None else self._times(parent_cols, self.pre[j])
-            for slot, axis in self._slots[j]:
-                c, s = cos[slot], sin[slot]
-                a, b = self._OTHER[axis]
-                cols[a], cols[b] = c * cols[a] + s * cols[b], c * cols[b] - s * cols[a]
-            if self.pre[j] is not None:
-                cols = self._times(cols, self.pre[j].T)
-            rot[j] = cols
-            vec = self.offsets[j][None]
-            if self.trans[j]:
-                vec = np.repeat(vec, B, axis=0)
-                for ci, axis in self.trans[j]:
-                    vec[:, axis] += ch[:, ci]
-            if p < 0:
-                pos[j] = np.broadcast_to(vec, (B, 3))   # a root's offset is in world coordinates
-                continue
-            frame = cols if self.own[j] else parent_cols
-            pos[j] = pos[p] + frame[0] * vec[:, 0:1] + frame[1] * vec[:, 1:2] + frame[2] * vec[:, 2:3]
-        return np.stack([np.broadcast_to(pos[k], (B, 3)) for k in self.keypoints], axis=1)
-
-
-class FastFramePosterior:
-    """A :class:`~sgprob.densities.FramePosterior` with a faster ``logp_batch`` (same values).
-
-    ``logp`` and ``logp_and_grad`` are the posterior's own; ``logp_batch`` evaluates the reprojection term
-    with :class:`_ColumnKinematics` and every other component with its own ``logp_batch``.
-    """
-
-    def __init__(self, posterior: FramePosterior):
-        self.posterior = posterior
-        self.dim = posterior.dim
-        likes = [c for c in posterior.components if isinstance(c, ReprojectionLikelihood)]
-        self._others = [(w, c) for w, c in zip(posterior._weights, posterior.components)
-                        if w and not isinstance(c, ReprojectionLikelihood)]
-        self._likes = []
-        for lik in likes:
-            if lik.n_visible:
-                self._likes.append((lik, _ColumnKinematics(lik.skeleton, lik.joint_index)))
-
-    def logp(self, theta) -> float:
-        return self.posterior.logp(theta)
-
-    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
-        return self.posterior.logp_and_grad(theta)
-
-    def logp_batch(self, thetas) -> np.ndarray:
-        thetas = as_thetas(thetas, self.dim)
-        total = np.zeros(len(thetas))
-        for lik, kin in self._likes:
-            residual = lik.uv - lik.camera.project(kin.positions(lik.channels(thetas)))
-            sq = np.sum(residual ** 2, axis=-1)
-            s2 = lik.sigma ** 2
-            if lik.robust is None:
-                total -= (lik.confidence * sq).sum(axis=-1) / (2 * s2)
-            else:
-                nu = lik.robust
-                total -= (lik.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))).sum(axis=-1)
-        for w, c in self._others:
-            total += w * c.logp_batch(thetas)
-        return total
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
@@ -393,10 +273,8 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     config = config or McmcConfig()
     rng = np.random.default_rng(rng)
     started = time.perf_counter()
-    fast = posterior if isinstance(posterior, FastFramePosterior) else (
-        FastFramePosterior(posterior) if isinstance(posterior, FramePosterior) else posterior)
-    base = delta_density(fast, prior, params) if prior is not None else fast
-    phi0 = base.to_u(theta_start) if prior is not None else as_theta(theta_start, fast.dim)
+    base = delta_density(posterior, prior, params) if prior is not None else posterior
+    phi0 = base.to_u(theta_start) if prior is not None else as_theta(theta_start, posterior.dim)
 
     def objective(u):
         value, grad = base.logp_and_grad(u)
