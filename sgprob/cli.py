@@ -201,6 +201,7 @@ def cmd_import(args: argparse.Namespace) -> str:
         camera=template.camera,
         fps=args.fps or template.fps,
         image_size=template.image_size,
+        init=template.init,
     )
     write_observations(observations, args.out)
     return f"imported {len(observations.uv)} frames of {args.format} keypoints -> {args.out}"
@@ -281,7 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--format", choices=["coco", "openpose"], required=True)
     im.add_argument("--input", type=Path, required=True, help="COCO results JSON or OpenPose JSON folder")
     im.add_argument("--skeleton", choices=["asf", "bvh"], default="asf", help="joint naming to map onto")
-    im.add_argument("--camera-from", type=Path, required=True, help="observation file giving camera and image size")
+    im.add_argument("--camera-from", type=Path, required=True,
+                    help="observation file giving the camera, image size and the initial root pose")
     im.add_argument("--fps", type=float, default=None)
     im.add_argument("--out", type=Path, required=True)
 
