@@ -164,6 +164,11 @@ def load_result(path: str | PathLike) -> TrackingResult:
         return FormatError(message, path=path, field=name or None)
 
     try:
+        with open(path, "rb") as stream:
+            signature = stream.read(6)
+        # Anything else np.load would try to read as a pickle, and say so in a confusing message.
+        if not signature.startswith((b"PK\x03\x04", b"PK\x05\x06", b"\x93NUMPY")):
+            raise FormatError("not an NPZ archive (no zip signature at the start of the file)", path=path)
         archive = np.load(path, allow_pickle=False)
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise FormatError("not an NPZ archive (a single .npy array)", path=path)
