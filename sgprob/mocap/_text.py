@@ -21,6 +21,8 @@ def read_lines(path) -> list[str]:
         raise FormatError(f"cannot read file: {e.strerror or e}", path=p) from None
     if b"\x00" in data:
         raise FormatError("binary data (NUL bytes) in a text file", path=p)
+    if not data.strip():
+        raise FormatError("the file is empty", path=p)
     return data.decode("utf-8", errors="replace").splitlines()
 
 
