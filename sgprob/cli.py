@@ -116,6 +116,13 @@ def cmd_track(args: argparse.Namespace) -> str:
     from sgprob.observations import read_observations
     from sgprob.tracking import track
 
+    config = None
+    if args.move_steps:
+        if args.backend != "pf":
+            raise InputError("--move-steps applies to --backend pf only")
+        from sgprob.inference.pose_particle import PFConfig
+
+        config = PFConfig(move_steps=args.move_steps)
     bundle = load_model(args.model)
     observations = read_observations(args.observations, skeleton=bundle.skeleton)
     result = track(
@@ -127,6 +134,7 @@ def cmd_track(args: argparse.Namespace) -> str:
         rng=args.seed,
         progress=_progress(args),
         n_jobs=args.jobs,
+        config=config,
     )
     result.save(args.out)
     per_frame = float(np.mean(result.runtime_s)) if len(result.runtime_s) else 0.0
@@ -252,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("--backend", choices=["map", "mcmc", "pf"], default="map")
     trk.add_argument("--no-prior", action="store_true", help="dynamics only, no pose prior")
     trk.add_argument("--particles", type=int, default=1000, help="particle-filter size")
+    trk.add_argument("--move-steps", type=int, default=0,
+                     help="pf: random-walk Metropolis steps per particle and frame (resample-move; 0: off)")
     trk.add_argument("--jobs", type=int, default=1, help="worker processes (mcmc)")
     trk.add_argument("--seed", type=int, default=0)
     trk.add_argument("--out", type=Path, required=True)

@@ -93,6 +93,58 @@ def test_pf_matches_kalman_within_monte_carlo_error():
     assert abs(bias_corrected - KF_LOGLIK) < 5 * logz.std(ddof=1) / np.sqrt(n_runs) + 0.01
 
 
+def _run_resample_move(zs, n_particles, seed, n_moves):
+    """The filter with a resample-move step: random-walk Metropolis on p(x_t | x_{t-1}) p(z_t | x_t)."""
+    rng = np.random.default_rng(seed)
+    state = pf.init(lambda n, r: M0 + r.standard_normal((n, 4)) @ np.linalg.cholesky(P0).T, n_particles, rng)
+    inv_lq = np.linalg.inv(_LQ)
+    means, variances, accept = [], [], []
+    for lw_fn in frame_weights(zs):
+        parents = state.particles
+
+        def move(particles, previous, ancestors, rng, lw_fn=lw_fn, parents=parents):
+            assert np.array_equal(previous, parents[ancestors])
+            target = lambda x: lw_fn(x) - 0.5 * np.sum(((x - previous @ F.T) @ inv_lq.T) ** 2, axis=1)
+            moved, rate = pf.metropolis(particles, target, 0.8 * np.sqrt(np.diag(Q)), n_moves, rng)
+            accept.append(rate)
+            return moved
+
+        state, summary = pf.step(state, propose, lw_fn, rng, move=move,
+                                 summarize=lambda x: np.concatenate([x, x**2], axis=1), quantiles=None)
+        means.append(summary.mean[:4])
+        variances.append(summary.mean[4:] - summary.mean[:4] ** 2)
+    return np.array(means), np.array(variances), float(np.mean(accept))
+
+
+def test_resample_move_matches_kalman_and_reduces_the_spread():
+    """With a move the filter still agrees with the Kalman filter, and its run-to-run spread shrinks
+    (the move restores the particle diversity that resampling removes)."""
+    n_runs, n_part = 12, 2000
+    runs = [_run_resample_move(ZS, n_part, 200 + s, 5) for s in range(n_runs)]
+    means = np.array([r[0] for r in runs])
+    variances = np.array([r[1] for r in runs])
+    assert 0.2 < np.mean([r[2] for r in runs]) < 0.9
+    z_mean = (means.mean(0) - KF_MEAN) / (means.std(0, ddof=1) / np.sqrt(n_runs))
+    z_var = (variances.mean(0) - KF_VAR) / (variances.std(0, ddof=1) / np.sqrt(n_runs))
+    assert np.abs(z_mean).max() < 5.0 and np.abs(z_var).max() < 5.0, (np.abs(z_mean).max(), np.abs(z_var).max())
+    plain = np.array([run_pf(ZS, n_part, 200 + s)[0] for s in range(n_runs)])
+    assert np.median(means.std(0, ddof=1)) < 0.9 * np.median(plain.std(0, ddof=1))
+
+
+def test_metropolis_samples_each_particles_own_target():
+    centres = np.array([[0.0, 0.0], [5.0, -3.0], [-2.0, 8.0]])
+    start = np.repeat(centres, 2000, axis=0) + 3.0
+    target = lambda x: -0.5 * np.sum((x - np.repeat(centres, 2000, axis=0)) ** 2 / 0.25, axis=1)
+    x, rate = pf.metropolis(start, target, 0.5, 200, rng=0)
+    assert 0.2 < rate < 0.8
+    for k, c in enumerate(centres):
+        block = x[k * 2000:(k + 1) * 2000]
+        np.testing.assert_allclose(block.mean(0), c, atol=0.05)
+        np.testing.assert_allclose(block.std(0), 0.5, rtol=0.08)
+    with pytest.raises(InputError):
+        pf.metropolis(start, target, -1.0, 5)
+
+
 def test_more_particles_means_smaller_error():
     errors = []
     for n_part in (100, 400, 1600):

@@ -3,6 +3,7 @@ simulation-based calibration on a small prior, and the tracker end to end (resul
 
 from __future__ import annotations
 
+import emcee
 import numpy as np
 import pytest
 from scipy.stats import binom
@@ -103,16 +104,43 @@ def test_sample_frame_recovers_a_gaussian():
     np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.1 * np.abs(target.cov).max())
 
 
-def test_independence_move_ratio():
-    move = pm.StudentIndependenceMove(df=5.0, scale=2.0)
-    rs = np.random.RandomState(0)
-    x0 = rs.standard_normal((4, 3))
-    new, factors = move._propose(x0, rs)
-    # ln q(x0) - ln q(x') for the t density, computed independently.
-    lq = lambda u: -0.5 * (5 + 3) * np.log(1 + np.sum(u * u, -1) / (5 * 4.0))
-    np.testing.assert_allclose(factors, lq(x0) - lq(new))
+def test_independence_move_density_and_block_evaluation():
+    move = pm.StudentIndependenceMove(df=5.0, scale=2.0, block_steps=7)
+    u = np.random.default_rng(0).standard_normal((4, 3))
+    # ln q(u) up to a constant for the t density, computed independently.
+    np.testing.assert_allclose(move._log_q(u), -0.5 * (5 + 3) * np.log(1 + np.sum(u * u, -1) / (5 * 4.0)))
+    calls = []
+    target = GaussianLogDensity(np.zeros(3), np.eye(3))
+
+    def log_prob(batch):
+        calls.append(len(batch))
+        return target.logp_batch(batch)
+
+    sampler = emcee.EnsembleSampler(8, 3, log_prob, moves=[move], vectorize=True)
+    sampler.run_mcmc(np.random.default_rng(1).standard_normal((8, 3)), 20)
+    # One call for the start, then one batch of 7 steps x 8 walkers per 7 steps.
+    assert calls == [8] + [56] * 3
     with pytest.raises(InputError):
         pm.StudentIndependenceMove(df=0)
+    with pytest.raises(InputError):
+        pm.StudentIndependenceMove(block_steps=0)
+
+
+@pytest.mark.parametrize("moves", ["independence", "mixture"])
+def test_independence_move_samples_a_gaussian(moves):
+    """The move alone (proposal twice as wide as the target, heavy-tailed) and mixed with the
+    random-walk move leave a Gaussian invariant: mean and covariance within Monte Carlo error."""
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((3, 3))
+    target = GaussianLogDensity(np.array([0.5, -0.3, 0.2]), 0.25 * (A @ A.T / 3 + np.eye(3)))
+    config = pm.McmcConfig(independence_weight=1.0 if moves == "independence" else 0.7, proposal_df=5.0,
+                           proposal_scale=2.0)
+    state = mcmc.init(target, np.zeros(3), scale=0.5, n_walkers=8, rng=3)
+    res = mcmc.run(state, target, min_steps=500, max_steps=20000, moves=pm._moves(config, 8, 3))
+    assert res.converged
+    se = np.sqrt(np.diag(target.cov) / res.ess)
+    assert np.all(np.abs(res.samples.mean(0) - target.mean) < 5 * se)
+    np.testing.assert_allclose(np.cov(res.samples.T), target.cov, atol=0.1 * np.abs(target.cov).max())
 
 
 def test_gaussian_block_prior_gradient():
@@ -145,7 +173,7 @@ def test_simulation_based_calibration(pca_bundle):
     """
     n = 30
     cal = pm.calibrate(pca_bundle, KEYPOINTS, n, rng=11, n_jobs=2, joints=["Head_end", "LeftHand"],
-                       config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600, pilot_steps=50))
+                       config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600))
     lo, hi = binom.ppf(0.001, n, 0.9) / n, binom.ppf(0.999, n, 0.9) / n
     cov = cal.coverage()
     assert np.all((cov >= lo) & (cov <= hi)), dict(zip(cal.names, cov))

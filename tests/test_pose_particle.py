@@ -95,8 +95,8 @@ def test_mixture_proposal_weights_are_correct_importance_weights(golf):
     guide[sl["x"]] += 0.1
     particles = np.broadcast_to(ancestor, (n, ancestor.size)).copy()
     prev = np.broadcast_to(previous, (n, ancestor.size)).copy()
-    dyn = pp._dynamics_proposal(model, 5, None, 0.0)(particles, prev, np.random.default_rng(2))
-    mixed, correction = pp._dynamics_proposal(model, 5, guide, 0.3)(particles, prev, np.random.default_rng(3))
+    dyn = pp._dynamics_proposal(model, 5, None, 0.0)[0](particles, prev, np.random.default_rng(2))
+    mixed, correction = pp._dynamics_proposal(model, 5, guide, 0.3)[0](particles, prev, np.random.default_rng(3))
     w = np.exp(correction)
     assert w.mean() == pytest.approx(1.0, abs=0.02)
     gx = np.r_[np.arange(6), np.arange(model.params.size)[sl["x"]]]
@@ -106,6 +106,49 @@ def test_mixture_proposal_weights_are_correct_importance_weights(golf):
         assert np.sqrt(np.cov(mixed[:, col], aweights=w)) == pytest.approx(scale, rel=0.05)
     # Without the correction the guided particles bias the proposal towards the guide.
     assert abs(mixed[:, 0].mean() - dyn[:, 0].mean()) > 0.2 * dyn[:, 0].std()
+
+
+def test_log_transition_is_the_dynamics_density(golf):
+    """The resample-move target's dynamics term, recomputed from the model's sigmas, damping and the
+    latent-jump mixture, for particles of two different ancestors (rows permuted by ``ancestors``)."""
+    bundle, obs, _ = golf
+    model = pp.init(bundle, obs, config=config(latent_jump=0.2)).model
+    sl = model.params.slices
+    rng = np.random.default_rng(7)
+    n, dim = 6, model.params.size
+    particles = rng.standard_normal((n, dim)) * 0.1
+    particles[:, sl["G"]] += model.root_init
+    prev = particles + 0.01 * rng.standard_normal((n, dim))
+    propose, log_transition = pp._dynamics_proposal(model, 5, None, 0.0)
+    new = propose(particles, prev, rng)
+    ancestors = rng.permutation(n)
+    mean = (particles + model.damping * (particles - prev))[ancestors]
+    z = (new - mean) / model.sigma
+    log_n = lambda cols: -0.5 * np.sum(z[:, cols] ** 2, 1) - np.sum(np.log(model.sigma[cols])) \
+        - 0.5 * len(cols) * np.log(2 * np.pi)
+    cols_x = np.arange(dim)[sl["x"]]
+    log_x = np.logaddexp(np.log(0.8) + log_n(cols_x), np.log(0.2) + model.latent_kde[1](new[:, cols_x]))
+    expected = log_n(np.r_[np.arange(6), np.arange(dim)[sl["y"]]]) + log_x
+    np.testing.assert_allclose(log_transition(new, ancestors), expected, rtol=1e-10)
+
+
+def test_resample_move_restores_particle_diversity(golf):
+    """Without the move a resampled set holds copies of a few ancestors; with it most particles differ,
+    and the filter is still reproducible from its seed."""
+    bundle, obs, _ = golf
+    distinct = {}
+    for steps in (0, 3):
+        state = pp.init(bundle, obs, config=config(n_particles=200, move_steps=steps))
+        rng = np.random.default_rng(1)
+        for t in range(4):
+            state, _ = pp.step(state, obs.uv[t], obs.confidence[t], rng)
+        distinct[steps] = len(np.unique(state.particles.particles, axis=0))
+    assert distinct[3] > 2 * distinct[0], distinct
+    again = pp.track(bundle, obs, rng=3, n_particles=100, config=config(move_steps=2))
+    once = pp.track(bundle, obs, rng=3, n_particles=100, config=config(move_steps=2))
+    np.testing.assert_array_equal(again.joints3d, once.joints3d)
+    with pytest.raises(InputError):
+        config(move_steps=-1)
 
 
 def test_first_frame_weights_reweight_to_the_broad_distribution(golf):
@@ -254,3 +297,10 @@ def test_cli_track_pf_end_to_end(tmp_path, capsys):
     assert r.backend == "pf" and r.joints3d_q05 is not None and r.extras["ess"].shape == (r.n_frames,)
     assert main(["evaluate", "--truth", str(truth), "--result", str(out)]) == 0
     assert "coverage_90" in capsys.readouterr().out
+    moved = tmp_path / "moved.npz"
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "pf", "--particles",
+                 "100", "--move-steps", "2", "--quiet", "--out", str(moved)]) == 0
+    assert load_result(moved).n_frames == r.n_frames
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--move-steps", "2",
+                 "--out", str(moved)]) == 2
+    assert "--backend pf only" in capsys.readouterr().err

@@ -13,7 +13,8 @@ Choices (see docs/inference.md for the measurements behind them):
   integrated autocorrelation time τ of every dimension *and* τ changed by less than ``tau_rtol`` (1 %) since
   the last check (every 100 steps), emcee's documented convergence rule. τ is emcee's
   ``get_autocorr_time(tol=0)`` estimator (the autocorrelation function averaged over walkers, Sokal's
-  automatic window c = 5), computed by :func:`integrated_time` with batched FFTs.
+  automatic window c = 5), computed by :func:`integrated_time` with batched FFTs (the checks on a thinned
+  chain once τ is known to be long, :func:`_check_time`).
 - **Burn-in** is ``ceil(2 max τ)`` steps, **thinning** ``max(1, floor(min τ / 2))`` steps.
 - **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
   after burn-in: the number of post-burn-in walker positions divided by the autocorrelation time. Thinning
@@ -86,6 +87,22 @@ def integrated_time(chain, c: float = 5.0) -> np.ndarray:
     past = np.arange(steps)[:, None] >= c * taus
     window = np.where(past.any(axis=0), past.argmax(axis=0), steps - 1)
     return taus[window, np.arange(n)]
+
+
+def _check_time(chain, previous) -> np.ndarray:
+    """τ for a convergence check, given the previous check's estimate (or None).
+
+    Once τ is known to be >= 10 steps, the chain thinned by ``k = ⌊min τ / 5⌋`` has τ_k ≈ τ / k (the
+    autocorrelation is smooth over lags ≪ τ; for an AR(1) chain with τ = 10 the error of k·τ_k is 1 %)
+    at 1/k of the FFT cost, which otherwise dominates long runs. The reported τ and ESS of :func:`run`
+    are always from the whole chain after burn-in.
+    """
+    k = 1
+    if previous is not None and np.all(np.isfinite(previous)):
+        k = max(1, int(np.min(previous) // 5))
+    if k == 1 or chain.shape[0] < 4 * k:
+        return integrated_time(chain)
+    return k * integrated_time(chain[::k])
 
 
 def _seed_random_state(rng: np.random.Generator):
@@ -312,7 +329,7 @@ def run(
             start = None
             if bar is not None:
                 bar.update(chunk)
-            tau = integrated_time(sampler.get_chain())
+            tau = _check_time(sampler.get_chain(), old_tau)
             finite = bool(np.all(np.isfinite(tau)))
             if finite and old_tau is not None:
                 converged = bool(np.all(tau_factor * tau < sampler.iteration)
@@ -331,7 +348,7 @@ def run(
             bar.close()
 
     n_steps = int(sampler.iteration)
-    tau_full = integrated_time(sampler.get_chain())
+    tau_full = tau  # the loop always ends with a check at the last step
     if np.all(np.isfinite(tau_full)):
         burn = math.ceil(2.0 * tau_full.max())
         thin = max(1, int(0.5 * tau_full.min()))

@@ -37,6 +37,7 @@ __all__ = [
     "StepSummary",
     "effective_sample_size",
     "init",
+    "metropolis",
     "resample",
     "run",
     "step",
@@ -242,12 +243,21 @@ def step(
     method: str = "systematic",
     summarize: Callable[[np.ndarray], np.ndarray] | None = None,
     quantiles: Sequence[float] | None = (0.05, 0.95),
+    move: Callable | None = None,
 ) -> tuple[ParticleState, StepSummary]:
-    """One SIR step: propose, weight, summarise, and resample if ESS < ``resample_threshold`` · N.
+    """One SIR step: propose, weight, summarise, resample if ESS < ``resample_threshold`` · N, then move.
 
     ``summarize(particles (N, n)) -> (N, m)`` picks what the mean and quantiles are reported of (e.g. 3D
     joint positions); default the state itself. ``quantiles=None`` skips them (they need a sort of every
     column, the largest cost of a step with many particles). Resampling keeps ``previous`` aligned with the particles.
+
+    ``move(particles (N, n), previous (N, n), ancestors (N,), rng) -> (N, n)``, if given, is the "move"
+    of resample-move (Gilks & Berzuini 2001): an MCMC kernel applied to every particle after the
+    resampling decision, which must leave each particle's conditional target
+    ``p(x_t | its history) p(z_t | x_t)`` invariant (``previous`` is its aligned x_{t−1}, ``ancestors``
+    the indices of its parent in the particle arrays before this step, for models with longer
+    histories). A weighted set stays properly weighted under such a kernel, and it restores the
+    diversity that resampling removes. The frame's summary is of the particles before the move.
     Raises InputError if the callables return wrong shapes or NaN, or if every particle gets zero weight.
     """
     if not 0.0 <= float(resample_threshold) <= 1.0:
@@ -288,8 +298,36 @@ def step(
         idx = resample(w, method, rng)
         new, previous = new[idx], previous[idx]
         lw = np.full(n_part, -np.log(n_part))
+    if move is not None:
+        ancestors = idx if resampled else np.arange(n_part)
+        new = _check_particles(move(new, previous, ancestors, rng), "move() result", new.shape)
     next_state = ParticleState(new, previous, lw, state.t + 1)
     return next_state, StepSummary(mean, qv, ess, bool(resampled), log_evidence)
+
+
+def metropolis(particles, log_target: Callable[[np.ndarray], np.ndarray], scale, n_steps: int, rng=None
+               ) -> tuple[np.ndarray, float]:
+    """``n_steps`` of random-walk Metropolis on every particle at once -> ``(particles (N, n), acceptance)``.
+
+    Proposal ``x' = x + scale ⊙ z``, ``z ~ N(0, I)`` (``scale``: scalar or ``(n,)``), accepted with
+    probability ``min(1, π_i(x') / π_i(x))`` where ``log_target(x (N, n)) -> (N,)`` is particle i's own
+    log target in row i - the building block of a :func:`step` ``move``. ``acceptance`` is the mean
+    acceptance rate over particles and steps.
+    """
+    rng = np.random.default_rng(rng)
+    x = _check_particles(particles, "particles").copy()
+    scale = np.broadcast_to(np.asarray(scale, dtype=float), (x.shape[1],))
+    if int(n_steps) < 1 or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise InputError(f"need n_steps >= 1 and a positive scale, got {n_steps}, {scale}")
+    lp = np.asarray(log_target(x), dtype=float)
+    accepted = 0
+    for _ in range(int(n_steps)):
+        proposal = x + scale * rng.standard_normal(x.shape)
+        lp_new = np.asarray(log_target(proposal), dtype=float)
+        ok = np.log(rng.random(len(x))) < lp_new - lp   # NaN or -inf proposals are rejected
+        x[ok], lp[ok] = proposal[ok], lp_new[ok]
+        accepted += int(ok.sum())
+    return x, accepted / (len(x) * int(n_steps))
 
 
 def run(

@@ -9,7 +9,9 @@ dynamics), conditioned - as in eq. 9 - on the previous frames' *MAP* estimates �
     for every frame t (independent given the θ̂; spread over processes by mcmc.map_frames):
         φ-density: θ = [G, y, x] -> φ = [G, δ, x], y = f(x) + σ(x)/W ⊙ δ, with log|det dθ/dφ|
         mode in φ (L-BFGS from θ̂_t), Laplace approximation there: φ = φ̂ + L u, u ≈ N(0, I)
-        emcee ensemble in u (vectorize=True): DEMove + an independence move from a Student-t on u
+        pilot: a large emcee ensemble in u (DEMove + an independence move from a Student-t on u), whose
+            second half refits the whitening; then a few of its walkers run on (independence move with
+            block-evaluated proposals + a Gaussian random walk; vectorize=True)
         run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
         outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
 
@@ -34,7 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import emcee
 import numpy as np
@@ -72,10 +74,14 @@ class McmcConfig:
 
     map_config: configuration of the MAP pass and of the frame posterior's likelihood and dynamics.
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
-    n_walkers: ensemble size (default ``2·dim + 2``).
+    pilot_walkers: ensemble size of the pilot (default ``2·dim + 2``, enough for DEMove and for the
+        covariance estimate of the refitted proposal).
+    n_walkers: walkers kept for the sampling run (the first of the pilot's; None: all). Fewer than
+        ``2·dim`` run the independence move alone.
     init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
     independence_weight: probability of the Student-t independence move at a step (else DEMove).
     proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
+    block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     pilot_steps: steps of an adaptive burn-in after which the proposal is refitted to the ensemble's mean
         and covariance (then fixed; the pilot is discarded). 0: the Laplace fit is kept.
@@ -90,22 +96,31 @@ class McmcConfig:
 
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
     variance_weight: float = 1.0
-    n_walkers: int | None = None
+    pilot_walkers: int | None = None
+    n_walkers: int | None = 32
     init_scale: float = 0.1
     independence_weight: float = 0.9
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
+    block_steps: int = 64
     min_steps: int = 200
     max_steps: int = 5000
     check_every: int = 50
     tau_factor: float = 50.0
     tau_rtol: float = 0.1
     refine_iters: int = 50
-    pilot_steps: int = 100
+    pilot_steps: int = 300
     hessian_step: float = 1e-4
     n_store: int = 200
     n_summary: int = 2000
     no_prior_pose_sd: float = 3.0
+
+    def __post_init__(self):
+        if self.n_walkers is not None and int(self.n_walkers) < 2:
+            raise InputError(f"n_walkers must be >= 2, got {self.n_walkers}")
+        if (self.n_walkers is not None and self.pilot_walkers is not None
+                and int(self.n_walkers) > int(self.pilot_walkers)):
+            raise InputError(f"n_walkers ({self.n_walkers}) cannot exceed pilot_walkers ({self.pilot_walkers})")
 
 
 # ---------------------------------------------------------------------------------------- densities
@@ -209,32 +224,59 @@ def laplace(density, center, step: float = 1e-4) -> tuple[np.ndarray, np.ndarray
     return precision, vec / np.sqrt(lam)
 
 
-class StudentIndependenceMove(emcee.moves.MHMove):
+class StudentIndependenceMove(emcee.moves.Move):
     """Independence Metropolis-Hastings move: every walker proposes a fresh draw from a multivariate t.
 
     ``q(u) ∝ (1 + |u|²/(ν c²))^{−(ν+n)/2}`` on the Laplace-whitened coordinates, centred on the mode, with
     ``ν = df`` and ``c = scale``. The acceptance ratio carries ``ln q(u) − ln q(u')``, so the move leaves
     any target invariant; it is efficient where the target is close to its Laplace approximation, and the
-    t tails keep it safe where the target is wider. Uses emcee's RandomState (seeded by the state).
+    t tails keep it safe where the target is wider.
+
+    The proposals do not depend on the walkers' positions, so the move draws them for ``block_steps``
+    steps at once and evaluates their log density in one batched call (emcee's ``compute_log_prob``,
+    vectorised): the image term costs ~15 µs per point in large batches but ~3 ms per call for one
+    ensemble, dominated by the per-joint Python overhead. Only the accept/reject is done step by step.
+    The chain is the one per-step proposals would give; only the order of the random draws differs.
+    Proposals left over when the run stops are discarded. Draws come from emcee's RandomState.
     """
 
-    def __init__(self, df: float = 8.0, scale: float = 1.1):
+    def __init__(self, df: float = 8.0, scale: float = 1.1, block_steps: int = 64):
         if not (df > 0 and scale > 0):
             raise InputError(f"df and scale must be positive, got {df}, {scale}")
+        if int(block_steps) < 1:
+            raise InputError(f"block_steps must be >= 1, got {block_steps}")
         self.df = float(df)
         self.scale = float(scale)
-        super().__init__(self._propose)
+        self.block_steps = int(block_steps)
+        self._owner = None        # the sampler's compute_log_prob the buffered values belong to
+        self._buffer = ()
+        self._next = 0
 
     def _log_q(self, u):
         n = u.shape[-1]
         return -0.5 * (self.df + n) * np.log1p(np.sum(u * u, axis=-1) / (self.df * self.scale ** 2))
 
-    def _propose(self, coords, random):
-        W, n = coords.shape
-        z = random.standard_normal((W, n))
-        w = random.chisquare(self.df, size=W)
-        new = self.scale * z / np.sqrt(w / self.df)[:, None]
-        return new, self._log_q(coords) - self._log_q(new)
+    def _refill(self, model, n_walkers: int, n: int) -> None:
+        k = self.block_steps * n_walkers
+        z = model.random.standard_normal((k, n))
+        w = model.random.chisquare(self.df, size=k)
+        proposals = self.scale * z / np.sqrt(w / self.df)[:, None]
+        log_prob, _ = model.compute_log_prob_fn(proposals)
+        shape = (self.block_steps, n_walkers)
+        self._buffer = (proposals.reshape(*shape, n), np.asarray(log_prob).reshape(shape),
+                        self._log_q(proposals).reshape(shape))
+        self._owner, self._next = model.compute_log_prob_fn, 0
+
+    def propose(self, model, state):
+        n_walkers, n = state.coords.shape
+        if (self._owner != model.compute_log_prob_fn or self._next == self.block_steps
+                or self._buffer[0].shape[1:] != (n_walkers, n)):
+            self._refill(model, n_walkers, n)
+        u, log_prob, log_q = (b[self._next] for b in self._buffer)
+        self._next += 1
+        log_ratio = log_prob - state.log_prob + self._log_q(state.coords) - log_q
+        accepted = np.log(model.random.rand(n_walkers)) < log_ratio
+        return self.update(state, emcee.State(u.copy(), log_prob=log_prob.copy()), accepted), accepted
 
 
 # ---------------------------------------------------------------------------------------- one frame
@@ -260,6 +302,23 @@ class FrameSamples:
     converged: bool
     runtime_s: float
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
+
+
+def _moves(config: McmcConfig, n_walkers: int, dim: int) -> list:
+    """emcee moves: the independence move at weight ``independence_weight``, and a local move.
+
+    The local move is DEMove when the ensemble has >= 2·dim walkers (a smaller one spans only a
+    subspace, which is why emcee refuses it), otherwise a Gaussian random walk with the optimal
+    scaling for a whitened target, ``N(0, 2.38²/dim · I)``. The local move keeps the chain moving where
+    the target is much denser than the fixed proposal (an independence sampler alone sticks there).
+    Fresh instances: the independence move's buffered proposals belong to one density.
+    """
+    independence = StudentIndependenceMove(config.proposal_df, config.proposal_scale, config.block_steps)
+    w = config.independence_weight
+    if w >= 1.0:
+        return [(independence, 1.0)]
+    local = emcee.moves.DEMove() if n_walkers >= 2 * dim else emcee.moves.GaussianMove(2.38 ** 2 / dim)
+    return [(local, 1.0 - w), (independence, w)]
 
 
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
@@ -289,26 +348,32 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
             phi0 = res.x
     _, scale = laplace(base, phi0, config.hessian_step)
     white = Reparametrized.affine(base, phi0, scale)
-    state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.n_walkers, rng=rng)
-    w = config.independence_weight
-    moves = [(emcee.moves.DEMove(), 1.0 - w), (StudentIndependenceMove(config.proposal_df, config.proposal_scale), w)]
-    moves = [(m, p) for m, p in moves if p > 0]
+    state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.pilot_walkers,
+                      rng=rng)
     if config.pilot_steps > 0:
         # Burn-in that also adapts: the second half of a pilot run gives the posterior's mean and
         # covariance, a better Gaussian fit than the Laplace approximation where the posterior is skewed
         # (a latent far from the training data). The proposal is fixed after it, and the pilot discarded.
-        state, chain, _ = mcmc.step(state, white, config.pilot_steps, moves=moves)
+        state, chain, _ = mcmc.step(state, white, config.pilot_steps, moves=_moves(config, state.n_walkers,
+                                                                                    white.dim))
         pts = chain[chain.shape[0] // 2:].reshape(-1, white.dim)
         phis = white.to_theta(pts)
         lam, vec = np.linalg.eigh(np.cov(phis.T))
         refit = vec * np.sqrt(np.maximum(lam, 1e-12 * lam.max()))
         phi_walkers = white.to_theta(state.coords)
         white = Reparametrized.affine(base, phis.mean(axis=0), refit)
-        coords = white.to_u(phi_walkers)
-        state = mcmc.EnsembleState(coords, white.logp_batch(coords), state.random_state)
+        state = replace(state, coords=white.to_u(phi_walkers))
+    if config.n_walkers is not None:
+        if config.n_walkers > state.n_walkers:
+            raise InputError(f"n_walkers ({config.n_walkers}) exceeds the pilot's {state.n_walkers} walkers")
+        # The pilot's ensemble is large for a good covariance estimate; the run keeps the first walkers
+        # (exchangeable: any subset is as good): its cost is linear in walkers, its length (50 τ) is not.
+        state = replace(state, coords=state.coords[:config.n_walkers])
+    state = replace(state, log_prob=white.logp_batch(state.coords))
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=moves)
+                      moves=_moves(config, state.n_walkers, white.dim))
+
     def to_theta(u):
         phi = white.to_theta(u)
         return base.to_theta(phi) if prior is not None else phi

@@ -89,6 +89,9 @@ class PFConfig:
     map_fraction: fraction α of the particles proposed around the MAP estimate for frames t ≥ 2 (0: off,
         and the MAP tracker is not run after frame 1). map_spread: their spread, × the dynamics sigmas.
     resample_threshold: resample when ESS < threshold · N. method: filterpy resampler.
+    move_steps: random-walk Metropolis steps of the resample-move step applied to every particle of
+        frames t ≥ 1 (0: off), targeting its own ``p_dyn(φ_t | history) × potentials``; each step costs
+        one more batched evaluation of the potentials. move_scale: its proposal sd, × the dynamics sigmas.
     n_samples: joint sets per frame kept in ``samples3d`` (0: none; at most 200).
     summary_draws: the joint mean and quantiles are computed from this many systematic draws when there
         are more particles (all joints' kinematics for every particle would dominate the cost).
@@ -116,6 +119,8 @@ class PFConfig:
     map_spread: float = 1.0
     resample_threshold: float = 0.5
     method: str = "systematic"
+    move_steps: int = 0
+    move_scale: float = 0.1
     n_samples: int = 100
     summary_draws: int = 256
     map_config: map_backend.MapConfig | None = None
@@ -134,7 +139,9 @@ class PFConfig:
             raise InputError(f"latent_prior must be 'kde' or 'gaussian', got {self.latent_prior!r}")
         if self.method not in particle.RESAMPLERS:
             raise InputError(f"unknown resampling method {self.method!r}; choose one of {sorted(particle.RESAMPLERS)}")
-        positive = [self.sigma_delta, self.sigma_x_fraction, self.sigma_y_fraction, self.sigma_y_floor,
+        if int(self.move_steps) < 0:
+            raise InputError(f"move_steps must be >= 0, got {self.move_steps}")
+        positive = [self.move_scale, self.sigma_delta, self.sigma_x_fraction, self.sigma_y_fraction, self.sigma_y_floor,
                     self.first_frame_sigma_scale, self.init_spread, self.map_spread, *self.sigma_G, *self.init_sigma_G]
         if not all(np.isfinite(v) and v > 0 for v in positive):
             raise InputError("the particle filter's noise levels and spreads must be positive")
@@ -341,7 +348,11 @@ def _first_proposal(model: PFModel, guide: np.ndarray | None):
 
 def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: float):
     """Frames t ≥ 1: the (damped constant-velocity / random-walk) dynamics, mixed with N(guide, ·) on the
-    (G, x) block at fraction ``alpha``; the correction is ``log p_dyn,i(G, x) − log q_i(G, x)``."""
+    (G, x) block at fraction ``alpha``; the correction is ``log p_dyn,i(G, x) − log q_i(G, x)``.
+
+    Returns ``(propose, log_transition)``; ``log_transition(φ (N, dim), ancestors (N,))`` is the log
+    dynamics density of φ given the history of particle ``ancestors[i]`` of the last ``propose`` call
+    (for the resample-move step)."""
     cfg = model.config
     sl = model.params.slices
     scale = cfg.first_frame_sigma_scale if t == 1 else 1.0
@@ -363,10 +374,18 @@ def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: 
                              np.log(jump) + kde_log_density(block[:, n_g:]))
         return _log_normal(block[:, :n_g], mean[:, :n_g], sigma[:n_g]) + log_x
 
+    memo = {}
+    pose = np.setdiff1d(np.arange(model.params.size), gx)
+
+    def log_transition(phi, ancestors):
+        mean = memo["mean"][ancestors]
+        return log_dynamics(phi[:, gx], mean) + _log_normal(phi[:, pose], mean[:, pose], sigma[pose])
+
     def propose(particles, previous, rng):
         # Frame 1 has one predecessor only: zero velocity.
         prev2 = particles if (t == 1 or previous is None) else previous
         mean = particles + model.damping * (particles - prev2)
+        memo["mean"] = mean
         n = particles.shape[0]
         new = mean + sigma * rng.standard_normal(particles.shape)
         if jump > 0:
@@ -383,7 +402,7 @@ def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: 
         log_q = np.logaddexp(np.log1p(-alpha) + log_dyn, np.log(alpha) + log_map) if alpha < 1 else log_map
         return new, log_dyn - log_q
 
-    return propose
+    return propose, log_transition
 
 
 # ---------------------------------------------------------------------------- one frame
@@ -416,10 +435,18 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
             guide = _to_phi(model, map_state.estimate.theta)
     elif t >= 2:
         map_state = None     # not needed any more: free its history
+    move = None
     if t == 0:
         propose = _first_proposal(model, guide)
     else:
-        propose = _dynamics_proposal(model, t, guide, alpha if guide is not None else 0.0)
+        propose, log_transition = _dynamics_proposal(model, t, guide, alpha if guide is not None else 0.0)
+        if cfg.move_steps > 0:
+            def move(particles, previous, ancestors, rng):
+                def log_target(phi):
+                    potential = likelihood.logp_batch(to_theta(model, phi)) + _prior_potential(model, phi)
+                    return potential + log_transition(phi, ancestors)
+                return particle.metropolis(particles, log_target, cfg.move_scale * model.sigma, cfg.move_steps,
+                                           rng)[0]
 
     last = {}   # θ of the weighted particles, reused by the summary (particle.step passes the same array)
 
@@ -432,7 +459,7 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
 
     new_particles, summary = particle.step(state.particles, propose, log_weight, rng,
                                            resample_threshold=cfg.resample_threshold, method=cfg.method,
-                                           summarize=summarize, quantiles=None)
+                                           summarize=summarize, quantiles=None, move=move)
     theta_mean = summary.mean
     joints_mean, q05, q95, samples = _joint_summary(model, new_particles, summary.resampled, rng)
     log_post = likelihood.logp(theta_mean)
