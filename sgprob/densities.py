@@ -15,6 +15,7 @@ respect to the whole of ``θ`` (zeros for blocks a component does not depend on)
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -161,9 +162,10 @@ class _KeypointKinematics:
     joints and channels; the image term needs only the K keypoints, their ancestors and the channels
     θ drives, and is evaluated thousands of times per sequence. This evaluates the same kinematics
     (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``p_j = p_parent + (R_j | R_parent) · offset_j``, rotation
-    axes outermost first) with one batched matrix product per tree *level*, and the Jacobian as
-    ``axis_c × (p_k − pivot_c)`` for all (keypoint, channel) pairs at once. A test checks it against
-    the skeleton's own kinematics.
+    axes outermost first) with all joints batched: world rotations by pointer jumping (⌈log2 depth⌉
+    batched products instead of one per tree level), positions as one product of the rotated
+    offsets with the 0/1 ancestry matrix, and the Jacobian as ``axis_c × (p_k − pivot_c)`` for all
+    (keypoint, channel) pairs at once. A test checks it against the skeleton's own kinematics.
 
     ``keypoints (K,)`` joint indices; ``channels (n,)`` channel indices to differentiate.
     """
@@ -183,7 +185,6 @@ class _KeypointKinematics:
         depth = np.zeros(n_j, dtype=int)
         for i in range(1, n_j):
             depth[i] = depth[self.parent[i]] + 1 if self.parent[i] >= 0 else 0
-        self.levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)] if n_j > 1 else []
         self.offsets = np.asarray(skeleton.offsets)[joints]
         self.own = np.asarray(skeleton.offset_in_own_frame)[joints].astype(bool)
         self.pre = np.asarray(skeleton.pre_rotation)[joints]
@@ -224,6 +225,33 @@ class _KeypointKinematics:
         self.trans_axis = np.array([trans_of[int(chan[c])][1] for c in self.trans_cols], dtype=int)
         self.trans_mask = ancestors[:, self.trans_joint]
         self.n_out = len(chan)
+        # Index arrays of the hot path, so that it does plain fancy indexing instead of np.where /
+        # take_along_axis (whose per-call overhead dominated the single-frame Jacobian). Index n_j
+        # is an identity rotation standing in for the root's missing parent.
+        self._joint_range = np.arange(n_j)
+        anc = np.r_[np.where(self.parent >= 0, self.parent, n_j), n_j]
+        # World rotations by pointer jumping: after step s every joint holds the product of the local
+        # rotations of its 2^s nearest ancestors-or-self, so log2(depth) batched products replace
+        # one per tree level.
+        self._jumps = []
+        while len(self._jumps) == 0 or 2 ** len(self._jumps) <= depth.max():
+            self._jumps.append(anc)
+            anc = anc[anc]
+        # The frame of each joint's offset: its own, its parent's, or the world's for the root.
+        self._frame = np.where(self.own & (self.parent >= 0), np.arange(n_j), self._jumps[0][:n_j])
+        # Positions are sums of the rotated offsets over ancestors-or-self: one matrix product.
+        self._ancestry = np.zeros((n_j, n_j))
+        for i in range(n_j):
+            a = i
+            while a >= 0:
+                self._ancestry[i, a] = 1.0
+                a = self.parent[a]
+        j = self.rot_joint
+        self._rot_parent = self.parent[j]             # −1, the root's, indexes the identity at n_j
+        self._rot_pivot = np.where(self.own[j] & (self.parent[j] >= 0), self.parent[j], j)
+        j = self.trans_joint
+        # A translation moves along a world axis (root), its own frame's or its parent's axis.
+        self._trans_frame = np.where(self.parent[j] < 0, -1, np.where(self.own[j], j, self.parent[j]))
 
     def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
@@ -236,42 +264,32 @@ class _KeypointKinematics:
         partial = np.broadcast_to(self.pre, (B, n_j, 3, 3))
         local_axes = np.empty((B, n_j, elem.shape[2], 3))
         for slot in range(elem.shape[2]):
-            local_axes[:, :, slot] = np.take_along_axis(
-                partial, self.slot_axis[None, :, slot, None, None], axis=3)[..., 0]
+            local_axes[:, :, slot] = np.swapaxes(partial, -1, -2)[:, self._joint_range, self.slot_axis[:, slot]]
             partial = partial @ elem[:, :, slot]
         local_rot = partial @ np.swapaxes(self.pre, -1, -2)
         vec = np.broadcast_to(self.offsets, (B, n_j, 3)).copy()
         if len(self.trans):
             vec[:, self.trans[:, 0], self.trans[:, 2]] += ch[:, self.trans[:, 1]]
-        rot = np.empty((B, n_j, 3, 3))
-        pos = np.empty((B, n_j, 3))
-        rot[:, 0] = local_rot[:, 0]
-        pos[:, 0] = vec[:, 0]
-        for level in self.levels:
-            par = self.parent[level]
-            rot[:, level] = rot[:, par] @ local_rot[:, level]
-            frame = np.where(self.own[level, None, None], rot[:, level], rot[:, par])
-            pos[:, level] = pos[:, par] + np.einsum("bjac,bjc->bja", frame, vec[:, level])
+        rot = np.empty((B, n_j + 1, 3, 3))
+        rot[:, n_j] = np.eye(3)
+        rot[:, :n_j] = local_rot
+        for anc in self._jumps:
+            rot = rot[:, anc] @ rot
+        pos = self._ancestry @ (rot[:, self._frame] @ vec[..., None])[..., 0]         # (B, n_j, 3)
         key_pos = pos[:, self.key_local]
-        parent_rot = np.concatenate([np.broadcast_to(np.eye(3), (B, 1, 3, 3)), rot[:, self.parent[1:]]], axis=1)
         jac = np.zeros((B, len(self.key_local), 3, self.n_out))
         if len(self.rot_cols):
-            j = self.rot_joint
-            axis = np.einsum("bjac,bjc->bja", parent_rot[:, j], local_axes[:, j, self.rot_slot])   # (B, n, 3)
-            par = np.where(self.parent[j] >= 0, self.parent[j], j)
-            pivot = np.where((self.own[j] & (self.parent[j] >= 0))[None, :, None], pos[:, par], pos[:, j])
-            arm = key_pos[:, :, None, :] - pivot[:, None]                                           # (B,K,n,3)
-            a = np.broadcast_to(axis[:, None], arm.shape)
+            # The axis of a rotation channel in world coordinates, and the point it turns about.
+            axis = (rot[:, self._rot_parent] @ local_axes[:, self.rot_joint, self.rot_slot, :, None])[..., 0]
+            arm = key_pos[:, :, None, :] - pos[:, None, self._rot_pivot]                   # (B, K, n, 3)
+            a = axis[:, None]
             cross = np.stack([a[..., 1] * arm[..., 2] - a[..., 2] * arm[..., 1],
                               a[..., 2] * arm[..., 0] - a[..., 0] * arm[..., 2],
-                              a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]], axis=-1)
-            jac[..., self.rot_cols] = np.swapaxes(cross * self.rot_mask[None, :, :, None], -1, -2)
+                              a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]], axis=-2)  # (B, K, 3, n)
+            jac[..., self.rot_cols] = cross * self.rot_mask[None, :, None, :]
         if len(self.trans_cols):
-            j = self.trans_joint
-            frame = np.where((self.own[j] | (self.parent[j] < 0))[None, :, None, None], rot[:, j], parent_rot[:, j])
-            frame = np.where((self.parent[j] < 0)[None, :, None, None], np.eye(3), frame)
-            col = np.take_along_axis(frame, self.trans_axis[None, :, None, None], axis=3)[..., 0]  # (B, n, 3)
-            jac[..., self.trans_cols] = np.swapaxes(col[:, None] * self.trans_mask[None, :, :, None], -1, -2)
+            col = rot[:, self._trans_frame, :, self.trans_axis]                            # (n, B, 3)
+            jac[..., self.trans_cols] = np.moveaxis(col, 0, -1)[:, None] * self.trans_mask[None, :, None, :]
         return key_pos, jac
 
 
@@ -313,19 +331,38 @@ class PosePrior:
     def logp(self, theta) -> float:
         return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
 
-    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+    def _residual_form(self, theta):
+        """``(logp, grad (dim,), scale (D,), dr/dx (D, q))`` from one ``predict_grad`` call, with
+        ``−logp = |r|²/2 + v (D/2) ln σ²(x) + |x|²/2``, ``r = scale ⊙ (y − f(x))``, ``scale = W/σ(x)``."""
         theta = _as_theta(theta, self.dim)
-        x = theta[self._x]
-        value, d_x, d_y = self.prior.pose_nll_grad(x, theta[self._y])
-        value, d_x = float(value), np.array(d_x, dtype=float)
-        if self._relief:
-            _, var, _, d_var = self.prior.predict_grad(x)
-            value -= self._relief * float(np.log(var))
-            d_x -= self._relief * np.asarray(d_var) / var
+        x, y = theta[self._x], theta[self._y]
+        mean, var, dmean, dvar = self.prior.predict_grad(x)
+        scale = self.prior.W / np.sqrt(var)
+        r = scale * (y - mean)
+        # dr/dx: the mean moves (−W/σ · df/dx) and σ rescales r (−r · dσ/dx / σ = −r · dvar/dx / (2σ²)).
+        jx = -scale[:, None] * dmean - np.outer(r, dvar / (2 * var))
+        log_weight = self.variance_weight * 0.5 * self.prior.pose_dim
+        value = 0.5 * float(r @ r) + log_weight * float(np.log(var)) + 0.5 * float(x @ x)
         grad = np.zeros(self.dim)
-        grad[self._y] = -np.asarray(d_y)
-        grad[self._x] = -d_x
-        return -value, grad
+        grad[self._y] = -scale * r
+        grad[self._x] = -(jx.T @ r + log_weight * dvar / var + x)
+        return -value, grad, scale, jx
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        value, grad, _, _ = self._residual_form(theta)
+        return value, grad
+
+    def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(logp, grad (dim,), curvature (dim, dim))``: the curvature is the Gauss-Newton ``JᵀJ`` of the
+        sum of squares ``|r|²/2 + |x|²/2``, ``r = W(y − f(x))/σ(x)``, a positive semi-definite
+        approximation of ``−∇² logp``; the ``v (D/2) ln σ²(x)`` term contributes its gradient only."""
+        value, grad, scale, jx = self._residual_form(theta)
+        curvature = np.zeros((self.dim, self.dim))
+        curvature[self._y, self._y] = np.diag(scale * scale)
+        curvature[self._y, self._x] = scale[:, None] * jx
+        curvature[self._x, self._y] = curvature[self._y, self._x].T
+        curvature[self._x, self._x] = jx.T @ jx + np.eye(jx.shape[1])
+        return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
         thetas = _as_thetas(thetas, self.dim)
@@ -383,14 +420,25 @@ class ReprojectionLikelihood:
         self.robust = None if robust is None else float(robust)
 
         kidx = np.asarray(keypoint_indices)
+        if kidx.ndim != 1:
+            raise InputError(f"keypoint_indices must have shape (K,), got {kidx.shape}")
+        if not np.issubdtype(kidx.dtype, np.integer) or np.any((kidx < 0) | (kidx >= len(skeleton.names))):
+            raise InputError(f"keypoint indices must be joint indices in [0, {len(skeleton.names)})")
+        self.keypoint_indices = kidx
+        self._base, self._chan = _channel_map(layout, 6, n_pose)
+        self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
+        # Kinematics of each visible subset, shared with the copies made by with_observations.
+        self._kinematics: dict = {}
+        self._observe(uv, confidence)
+
+    def _observe(self, uv, confidence) -> None:
+        kidx = self.keypoint_indices
         uv = np.asarray(uv, dtype=float)
         conf = np.asarray(confidence, dtype=float)
-        if kidx.ndim != 1 or uv.shape != (len(kidx), 2) or conf.shape != (len(kidx),):
+        if uv.shape != (len(kidx), 2) or conf.shape != (len(kidx),):
             raise InputError(
                 f"keypoint_indices (K,), uv (K, 2) and confidence (K,) disagree: "
                 f"{kidx.shape}, {uv.shape}, {conf.shape}")
-        if not np.issubdtype(kidx.dtype, np.integer) or np.any((kidx < 0) | (kidx >= len(skeleton.names))):
-            raise InputError(f"keypoint indices must be joint indices in [0, {len(skeleton.names)})")
         conf = np.where(np.isfinite(conf), conf, 0.0)
         if np.any(conf < 0):
             raise InputError("keypoint confidences must be non-negative")
@@ -399,11 +447,21 @@ class ReprojectionLikelihood:
         self.uv = uv[keep]
         self.confidence = conf[keep]
         self.n_visible = int(keep.sum())
+        key = tuple(self.joint_index.tolist())
+        if self.n_visible and key not in self._kinematics:
+            self._kinematics[key] = (_KeypointKinematics(self.skeleton, self.joint_index, self._chan),
+                                     _ColumnKinematics(self.skeleton, self.joint_index))
+        self._kin, self._positions = self._kinematics.get(key, (None, None))
 
-        self._base, self._chan = _channel_map(layout, 6, n_pose)
-        self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
-        self._kin = _KeypointKinematics(skeleton, self.joint_index, self._chan) if self.n_visible else None
-        self._positions = _ColumnKinematics(skeleton, self.joint_index) if self.n_visible else None
+    def with_observations(self, uv, confidence) -> ReprojectionLikelihood:
+        """The same term for another frame of the same keypoints, ``uv (K, 2)``, ``confidence (K,)``.
+
+        Shares the channel map and the kinematics (built once per visible subset, ~4 ms on the golf
+        skeleton), so a tracker pays them once per sequence instead of once per frame.
+        """
+        new = copy.copy(self)
+        new._observe(uv, confidence)
+        return new
 
     def channels(self, thetas) -> np.ndarray:
         """``(…, C)`` skeleton channels of parameter vectors ``(…, dim)``."""
@@ -450,6 +508,28 @@ class ReprojectionLikelihood:
         d_pos = np.einsum("bka,bkac->bkc", 2 * w[..., None] * residual, dproj)  # (B, K, 3)
         grad[:, self._gy] = np.einsum("bkc,bkcn->bn", d_pos, dpos)
         return value.sum(axis=-1), grad
+
+    def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(logp, grad (dim,), curvature (dim, dim))`` with the Gauss-Newton curvature
+        ``Σ_k 2 w_k J_kᵀ J_k`` (``J_k = dP(p_k)/dθ``, ``(2, dim)`` pixels per unit of θ): the exact
+        ``−∇² logp`` of the Gaussian term at zero residual, and for the Student-t the iteratively
+        reweighted least-squares curvature, positive semi-definite either way."""
+        theta = _as_theta(theta, self.dim)
+        grad = np.zeros(self.dim)
+        curvature = np.zeros((self.dim, self.dim))
+        if self.n_visible == 0:
+            return 0.0, grad, curvature
+        positions, dpos = self._kin.jacobian(self.channels(theta[None]))
+        projected, dproj = self.camera.project_jacobian(positions[0])        # (K, 2), (K, 2, 3)
+        jac = (dproj @ dpos[0]).reshape(2 * self.n_visible, -1)              # (2K, 6+D)
+        residual = self.uv - projected
+        value, w = self._weights(np.sum(residual ** 2, axis=-1))
+        grad[self._gy] = (2 * w[:, None] * residual).ravel() @ jac
+        weighted = np.repeat(np.sqrt(2 * w), 2)[:, None] * jac
+        # G and y are the leading, adjacent blocks of θ (_blocks checks it), so _gy is a slice.
+        block = slice(0, len(self._gy))
+        curvature[block, block] = weighted.T @ weighted
+        return float(value.sum()), grad, curvature
 
     def residuals(self, theta) -> np.ndarray:
         """``(K_visible, 2)`` pixel residuals ``u − P(p)`` at θ (for diagnostics)."""
@@ -541,6 +621,13 @@ class SecondOrderDynamics:
         grad[self._gy] = -z / self.sigma
         return -0.5 * float(z @ z), grad
 
+    def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact."""
+        value, grad = self.logp_and_grad(theta)
+        curvature = np.zeros((self.dim, self.dim))
+        curvature[self._gy, self._gy] = 1.0 / self.sigma ** 2
+        return value, grad, curvature
+
     def logp_batch(self, thetas) -> np.ndarray:
         z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma
         return -0.5 * np.sum(z ** 2, axis=1)
@@ -583,6 +670,18 @@ class FramePosterior:
                 value += w * v
                 grad += w * g
         return value, grad
+
+    def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(logp, grad (dim,), curvature (dim, dim))``: the weighted sums of the components' values,
+        gradients and positive semi-definite curvatures (for Gauss-Newton / Levenberg-Marquardt)."""
+        value, grad, curvature = 0.0, np.zeros(self.dim), np.zeros((self.dim, self.dim))
+        for w, c in zip(self._weights, self.components):
+            if w:
+                v, g, h = c.logp_grad_and_curvature(theta)
+                value += w * v
+                grad += w * g
+                curvature += w * h
+        return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
         thetas = _as_thetas(thetas, self.dim)

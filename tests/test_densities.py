@@ -259,3 +259,80 @@ def test_frame_posterior_sums_and_weights_the_prior(walk_prior):
         FramePosterior([lik, SecondOrderDynamics(np.zeros(9), np.zeros(9), 1.0, 1.0, frame_layout(3, 0))])
     with pytest.raises(InputError):
         FramePosterior([])
+
+
+def _fd_hessian(density, theta, eps=1e-5):
+    """Central differences of the analytic gradient (itself checked against finite differences)."""
+    n = len(theta)
+    hess = np.empty((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = eps * max(1.0, abs(theta[i]))
+        hess[i] = (density.logp_and_grad(theta + e)[1] - density.logp_and_grad(theta - e)[1]) / (2 * e[i])
+    return 0.5 * (hess + hess.T)
+
+
+def _assert_gauss_newton(density, theta, exact_hessian: bool):
+    """logp_grad_and_curvature agrees with logp_and_grad; its curvature is symmetric positive
+    semi-definite and, where the residuals vanish, equal to the finite-difference −∇² logp."""
+    value, grad, curv = density.logp_grad_and_curvature(theta)
+    ref_value, ref_grad = density.logp_and_grad(theta)
+    assert value == pytest.approx(ref_value, rel=1e-10, abs=1e-10)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(ref_grad).max()))
+    np.testing.assert_allclose(curv, curv.T, atol=1e-9 * np.abs(curv).max())
+    assert np.linalg.eigvalsh(curv).min() > -1e-8 * np.abs(curv).max()
+    if exact_hessian:
+        hess = -_fd_hessian(density, theta)
+        np.testing.assert_allclose(curv, hess, rtol=1e-4, atol=1e-4 * np.abs(hess).max())
+
+
+@pytest.mark.parametrize("robust", [None, 4.0])
+def test_reprojection_gauss_newton_curvature(scene, robust):
+    skeleton, layout, camera, kidx, channels = scene
+    params = frame_layout(len(layout.pose_names), 2)
+    theta = _theta(layout, channels, 5, latent=[0.3, -0.2])
+    conf = np.linspace(0.4, 1.0, len(kidx))
+    # At zero residual the Gauss-Newton (Gaussian) / IRLS (Student-t) curvature is the exact Hessian.
+    exact = ReprojectionLikelihood(skeleton, layout, camera, kidx, _observe(skeleton, camera, kidx, channels, 5),
+                                   conf, robust=robust, params=params)
+    _assert_gauss_newton(exact, theta, exact_hessian=True)
+    off = ReprojectionLikelihood(skeleton, layout, camera, kidx, _observe(skeleton, camera, kidx, channels, 2),
+                                 conf, robust=robust, params=params)
+    _assert_gauss_newton(off, theta, exact_hessian=False)
+    # A copy for another frame shares the kinematics and equals a freshly built term.
+    fresh = ReprojectionLikelihood(skeleton, layout, camera, kidx, off.uv, conf, robust=robust, params=params)
+    copied = exact.with_observations(off.uv, conf)
+    assert copied._kin is exact._kin and copied.logp(theta) == pytest.approx(fresh.logp(theta), rel=1e-12)
+    np.testing.assert_array_equal(copied.logp_grad_and_curvature(theta)[2], fresh.logp_grad_and_curvature(theta)[2])
+
+
+@pytest.mark.parametrize("kind", ["sgplvm", "ppca"])
+def test_pose_prior_gauss_newton_curvature(walk_prior, kind):
+    Y, sgplvm, ppca, _ = walk_prior
+    prior = sgplvm if kind == "sgplvm" else ppca
+    params = frame_layout(Y.shape[1], prior.latent_dim)
+    rng = np.random.default_rng(2)
+    x = prior.X[4] + 0.1 * rng.standard_normal(prior.latent_dim)
+    y = Y[5] + 0.02 * rng.standard_normal(Y.shape[1])
+    theta = params.pack(G=rng.standard_normal(6), y=y, x=x)
+    _assert_gauss_newton(PosePrior(prior, params, variance_weight=0.5), theta, exact_hessian=False)
+    # With v = 0 and y = f(x) the residual W(y − f)/σ vanishes: JᵀJ + I is the exact Hessian.
+    on_mean = params.pack(G=theta[:6], y=prior.predict(x)[0], x=x)
+    _assert_gauss_newton(PosePrior(prior, params, variance_weight=0.0), on_mean, exact_hessian=True)
+
+
+def test_dynamics_and_posterior_gauss_newton_curvature(walk_prior):
+    Y, sgplvm, _, (skeleton, layout, channels) = walk_prior
+    camera = Camera.preset("side", skeleton.forward(channels), skeleton)
+    kidx = skeleton.indices(WALK_KEYPOINTS)
+    params = frame_layout(Y.shape[1], 2)
+    thetas = [_theta(layout, channels, t, latent=sgplvm.X[t]) for t in (1, 2, 3)]
+    dyn = SecondOrderDynamics(thetas[1], thetas[0], 0.02, 0.05, params)
+    _assert_gauss_newton(dyn, thetas[2], exact_hessian=True)
+    lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, _observe(skeleton, camera, kidx, channels, 4),
+                                 np.ones(len(kidx)), params=params)
+    prior = PosePrior(sgplvm, params, 0.5)
+    post = FramePosterior([lik, prior, dyn], prior_weight=0.3)
+    _assert_gauss_newton(post, thetas[2], exact_hessian=False)
+    parts = [c.logp_grad_and_curvature(thetas[2])[2] for c in (lik, prior, dyn)]
+    np.testing.assert_allclose(post.logp_grad_and_curvature(thetas[2])[2], parts[0] + 0.3 * parts[1] + parts[2])

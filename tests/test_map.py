@@ -3,6 +3,7 @@ held-out walk segment (observed from simulated keypoints)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -131,3 +132,30 @@ def test_bad_observations_raise_input_error(walk, walk_obs):
                            uv=obs.uv, confidence=obs.confidence, init=None)
     with pytest.raises(InputError, match="init"):
         map_backend.init(bundle, no_init)
+
+
+def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    state = map_backend.init(bundle, obs, config=FAST)
+    for t in range(3):
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+    model = state.model
+    posterior = map_backend.frame_posterior(model, obs.uv[3], obs.confidence[3], state.history)
+    start = posterior.components[-1].mean_theta.copy()
+    start[model.params.slices["x"]] = state.history[-1][model.params.slices["x"]]
+    theta, value, evals = map_backend._local_search(model, posterior, start)
+    assert value == pytest.approx(posterior.logp(theta)) and value > posterior.logp(start)
+    # Levenberg-Marquardt stops at a stationary point: the gradient is small against the curvature.
+    _, grad, curv = posterior.logp_grad_and_curvature(theta)
+    assert grad @ np.linalg.solve(curv, grad) < 2 * model.config.local_tol
+    lbfgs, _, lbfgs_evals = map_backend._lbfgs(model, posterior, start, 200)
+    assert posterior.logp(lbfgs) == pytest.approx(value, abs=0.05) and evals < lbfgs_evals
+    # The wide search runs only when the local search ends doubt_margin below the reference.
+    never = replace(state, model=replace(model, config=replace(FAST, doubt_margin=np.inf)))
+    always = replace(state, model=replace(model, config=replace(FAST, doubt_margin=-np.inf)))
+    quick = map_backend.step(never, obs.uv[3], obs.confidence[3])
+    wide = map_backend.step(always, obs.uv[3], obs.confidence[3])
+    assert wide.n_evaluations - state.n_evaluations > quick.n_evaluations - state.n_evaluations
+    assert wide.estimate.log_posterior >= quick.estimate.log_posterior - 1e-9
+    assert quick.reference_logp is not None

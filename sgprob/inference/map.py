@@ -1,4 +1,5 @@
-"""Deterministic MAP tracker (paper §4): one L-BFGS maximisation of the frame posterior per frame.
+"""Deterministic MAP tracker (paper §4): a local maximisation of the frame posterior per frame,
+widened to a multi-start search only when the local answer is doubtful.
 
 Online, one frame at a time::
 
@@ -9,23 +10,31 @@ Online, one frame at a time::
 or simply ``track(bundle, observations)`` which loops and returns a :class:`~sgprob.results.TrackingResult`.
 
 The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + SecondOrderDynamics`` over
-``θ = [G, y, x]``. A multimodal SGPLVM prior traps a single local search, so each frame
+``θ = [G, y, x]`` (:func:`frame_posterior`). Each frame t ≥ 2
 
 1. predicts ``[Ĝ, ŷ]`` with the constant-velocity dynamics and ``x̂ = argmin_x L(x, ŷ)``;
 2. builds several starts: ``(Ĝ, ŷ, x̂)``, ``(Ĝ, ŷ, x_{t−1})``, the latent extrapolation
-   ``2x_{t−1} − x_{t−2}`` and the training latents nearest to ``x_{t−1}`` (with ``y = f(x)``);
-   they are ranked by the posterior and the best ``n_starts`` are optimised;
-3. optimises in the well-conditioned coordinates ``φ = [G, δ, x]`` with ``y = f(x) + σ(x) δ / W``
-   (same objective - no Jacobian term, we want the mode in θ - but the prior becomes ``|δ|²/2 + …``,
-   unit-scaled, where in θ it is 1-2 orders of magnitude stiffer than the image term);
-4. follows a continuation in the prior weight (``prior_weights``, ending at 1), so that the image
-   can pull the pose across the prior's ridges before the prior is fully enforced;
-5. keeps the start with the highest posterior.
+   ``2x_{t−1} − x_{t−2}`` and the training latents nearest to ``x_{t−1}`` (with ``y = f(x)``),
+   ranked by the posterior (one batched evaluation);
+3. **local search**: Levenberg-Marquardt from the best start with the Gauss-Newton curvature of the
+   posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~10-20 evaluations;
+4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
+   average of the previous frames' log posteriors), the **wide search** runs - the previous default
+   tracker: the best ``n_starts`` starts, each by L-BFGS in the coordinates ``φ = [G, δ, x]``,
+   ``y = f(x) + σ(x) δ / W`` (the prior becomes ``|δ|²/2 + …``, unit-scaled), following a
+   continuation in the prior weight (``prior_weights``, ending at 1) so that the image can pull the
+   pose across the prior's ridges - and the best of all end points is kept.
+
+On the benchmark the local search ends where the wide search does on every frame that passes the
+test; the wide search matters in the fast golf downswing, where the constant-velocity prediction is
+far off and the posterior drops by tens of nats (docs/tracking.md has the counts).
 
 Frames 0 and 1 have no (or only a first-order) dynamics: every training pose is fitted to the image
 by adjusting the root only (starting from the observation file's ``init`` root pose, or from frame 0),
-and the best few are optimised in full. Frames where every keypoint is missing are predicted from the
-dynamics (and the prior) and flagged in ``TrackingResult.extras['missing_frames']``.
+and the best few are optimised in full by the wide search. Frames where every keypoint is missing are
+predicted from the dynamics (pulled onto the prior by the local search) and flagged in
+``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
+dynamics prediction.
 """
 
 from __future__ import annotations
@@ -60,13 +69,19 @@ class MapConfig:
         standard deviation over the training poses, floored (radians).
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
-    n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised.
-    prior_weights: continuation schedule of the prior weight (the last one should be 1).
-    reparametrize: optimise ``[G, δ, x]`` (True) or ``[G, y, x]`` directly (False).
+    n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
+        by the wide search (the best-ranked ones).
+    prior_weights: continuation schedule of the prior weight in the wide search (the last one should be 1).
+    reparametrize: the wide search's L-BFGS optimises ``[G, δ, x]`` (True) or ``[G, y, x]`` (False).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
-    maxiter: L-BFGS iterations per stage. init_root_iters: iterations of the root-only fits.
-    init_candidates: training poses kept from the root-only fits of frames 0 and 1.
+    maxiter: L-BFGS iterations per stage of the wide search. init_root_iters: iterations of the
+        root-only fits. init_candidates: training poses kept from the root-only fits of frames 0 and 1.
+    local_maxiter, local_tol: Levenberg-Marquardt steps of the local search, and its stopping gain
+        (nats predicted by the quadratic model).
+    doubt_margin, reference_decay: the wide search runs when the local search ends more than
+        ``doubt_margin`` nats below the reference, an exponential moving average (weight
+        ``reference_decay`` on the past) of the tracked frames' log posteriors.
     """
 
     sigma_px: float = 3.0
@@ -78,13 +93,17 @@ class MapConfig:
     damping_G: float = 0.5
     damping_y: float = 1.0
     n_neighbours: int = 3
-    n_starts: int = 2
+    n_starts: int = 4
     prior_weights: tuple[float, ...] = (0.1, 1.0)
     reparametrize: bool = True
     variance_weight: float = 0.5
     maxiter: int = 60
     init_root_iters: int = 40
     init_candidates: int = 3
+    local_maxiter: int = 50
+    local_tol: float = 1e-3
+    doubt_margin: float = 20.0
+    reference_decay: float = 0.8
 
 
 @dataclass
@@ -104,28 +123,34 @@ class MapModel:
     root_init: np.ndarray
     config: MapConfig
     coords: DeltaCoordinates | None = None
+    likelihood: ReprojectionLikelihood | None = None
 
 
 @dataclass
 class FrameEstimate:
-    """The tracker's answer for one frame: θ ``(dim,)``, its log posterior, the time spent, and
-    ``missing`` (True when no keypoint was visible and θ is a prediction)."""
+    """The tracker's answer for one frame: θ ``(dim,)``, its log posterior, the time spent,
+    ``missing`` (True when no keypoint was visible and θ is a prediction), the posterior evaluations
+    spent and ``wide`` (True when the doubt test ran the wide search)."""
 
     theta: np.ndarray
     log_posterior: float
     runtime_s: float
     missing: bool
+    evaluations: int = 0
+    wide: bool = False
 
 
 @dataclass
 class MapState:
-    """Tracker state after ``t`` frames: the static model and the last two estimates."""
+    """Tracker state after ``t`` frames: the static model, the last two estimates, the evaluations
+    so far and the reference log posterior of the doubt test (None before frame 2)."""
 
     model: MapModel
     t: int = 0
     history: tuple = ()
     estimate: FrameEstimate | None = None
     n_evaluations: int = field(default=0)
+    reference_logp: float | None = None
 
 
 class DeltaCoordinates:
@@ -143,11 +168,20 @@ class DeltaCoordinates:
         self._G = params.slices["G"]
         self._y = params.slices["y"]
         self._x = params.slices["x"]
+        self._last = (None, None)
 
     def _predict(self, x):
+        # An optimiser's evaluation maps φ to θ and then pulls the gradient back at the same x:
+        # the last single-point prediction is kept so that it costs one predict_grad, not two.
+        key = x.tobytes() if x.ndim == 1 else None
+        if key is not None and key == self._last[0]:
+            return self._last[1]
         mean, var, dmean, dvar = self.prior.predict_grad(x)
         sd = np.sqrt(var)
-        return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
+        out = mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
+        if key is not None:
+            self._last = (key, out)
+        return out
 
     def to_theta(self, phi):
         phi = np.asarray(phi, dtype=float)
@@ -221,8 +255,12 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     sigma_G = np.r_[np.full(3, config.sigma_G[0]), np.full(3, config.sigma_G[1])]
     sigma_y = np.maximum(config.sigma_y_fraction * train_y.std(axis=0), config.sigma_y_floor)
     coords = DeltaCoordinates(prior, params) if (use_prior and config.reparametrize) else None
+    # The image term without observations: each frame's is a copy sharing its kinematics.
+    likelihood = ReprojectionLikelihood(skeleton, layout, observations.camera, kidx, np.full((len(kidx), 2), np.nan),
+                                        np.zeros(len(kidx)), sigma=config.sigma_px, robust=config.robust,
+                                        params=params)
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
-                     sigma_G, sigma_y, train_y, train_x, root_init, config, coords)
+                     sigma_G, sigma_y, train_y, train_x, root_init, config, coords, likelihood)
     return MapState(model)
 
 
@@ -242,8 +280,7 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
     """
     cfg = model.config
     weight = cfg.variance_weight if variance_weight is None else variance_weight
-    components = [ReprojectionLikelihood(model.skeleton, model.layout, model.camera, model.keypoint_indices, uv,
-                                         confidence, sigma=cfg.sigma_px, robust=cfg.robust, params=model.params)]
+    components = [model.likelihood.with_observations(uv, confidence)]
     if model.prior is not None:
         components.append(PosePrior(model.prior, model.params, weight))
     history = tuple(history)
@@ -258,7 +295,45 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
     return FramePosterior(components)
 
 
-def _maximise(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, float, int]:
+def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Levenberg-Marquardt from θ0 on the frame posterior, in θ -> ``(θ, logp(θ), evaluations)``.
+
+    ``posterior.logp_grad_and_curvature`` gives logp, its gradient and the Gauss-Newton curvature H
+    (−logp is a sum of squares - image, dynamics, ``|W(y − f(x))/σ(x)|²`` and ``|x|²`` - plus the
+    prior's ``v (D/2) ln σ²(x)``, which enters through its gradient only). Each step solves
+    ``(H + λ diag(H)) s = ∇logp`` and is taken when −logp decreases (a non-finite value - a joint
+    crossing the camera plane - counts as a failed step); λ follows Nielsen's rule. GN needs no
+    well-conditioned coordinates (it is invariant to rescaling), so it runs in θ, where an evaluation
+    is cheapest. It stops when the quadratic model promises less than ``local_tol`` nats (the
+    posterior's width is ~1 nat per direction), or after ``local_maxiter`` steps.
+    """
+    cfg = model.config
+    theta = np.asarray(theta0, dtype=float)
+    value, grad, curv = posterior.logp_grad_and_curvature(theta)
+    evals, lam, nu = 1, 1e-3, 2.0
+    if not np.isfinite(value):
+        return theta, value, evals
+    for _ in range(cfg.local_maxiter):
+        d = np.diag(curv)
+        # The relative floor keeps diag(H) + λ positive where a block (e.g. an unseen angle) has no curvature.
+        step = np.linalg.solve(curv + np.diag(lam * (d + 1e-9 * (1.0 + d.max()))), grad)
+        predicted = grad @ step - 0.5 * step @ curv @ step
+        if predicted < cfg.local_tol:
+            break
+        trial = theta + step
+        t_value, t_grad, t_curv = posterior.logp_grad_and_curvature(trial)
+        evals += 1
+        gain = t_value - value
+        if np.isfinite(t_value) and gain > 0:
+            theta, value, grad, curv = trial, t_value, t_grad, t_curv
+            lam *= max(1 / 3, 1 - (2 * gain / predicted - 1) ** 3)
+            nu = 2.0
+        else:
+            lam, nu = lam * nu, 2 * nu
+    return theta, float(value), evals
+
+
+def _lbfgs(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, float, int]:
     """L-BFGS from θ0 on ``density`` (in φ coordinates when the model has them).
 
     Returns ``(θ, logp(θ), evaluations)``. Non-finite values (a joint crossing the camera plane) are
@@ -285,7 +360,7 @@ def _continuation(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     theta, evals = theta0, 0
     weights = model.config.prior_weights if model.prior is not None else (1.0,)
     for w in weights:
-        theta, _, n = _maximise(model, posterior.with_prior_weight(w), theta, model.config.maxiter)
+        theta, _, n = _lbfgs(model, posterior.with_prior_weight(w), theta, model.config.maxiter)
         evals += n
     return theta, float(posterior.logp(theta)), evals
 
@@ -300,6 +375,26 @@ def _best_of(model: MapModel, posterior: FramePosterior, starts: np.ndarray) -> 
         if value > best_value:
             best, best_value = theta, value
     return best, best_value, evals
+
+
+def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, reference: float | None):
+    """A frame with dynamics: the local search from the best-ranked start; the wide search
+    (:func:`_best_of`) only when that ends more than ``doubt_margin`` nats below ``reference``.
+
+    The test saves the wide search where it would not change the answer: on the golf frames checked
+    the local search reached the wide search's point (docs/tracking.md), and when both run the
+    better one is kept. A non-finite local result is always doubtful.
+    Returns ``(θ, logp(θ), evaluations, whether the wide search ran)``.
+    """
+    order = np.argsort(-np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf))
+    theta, value, evals = _local_search(model, posterior, starts[order[0]])
+    doubtful = reference is not None and not value >= reference - model.config.doubt_margin
+    if doubtful:
+        wide, wide_value, n = _best_of(model, posterior, starts)
+        evals += n
+        if wide_value > value:
+            theta, value = wide, wide_value
+    return theta, value, evals, doubtful
 
 
 def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> tuple[np.ndarray, int]:
@@ -370,23 +465,29 @@ def step(state: MapState, uv, confidence) -> MapState:
     likelihood, components = posterior.components[0], posterior.components
     missing = likelihood.n_visible == 0
 
+    wide = False
     if missing:
         theta, evals = _predict_missing(model, posterior, history)
+        value = float(posterior.logp(theta))
     elif len(history) < 2:
         G0 = model.root_init if not history else history[-1][model.params.slices["G"]]
-        theta, _, evals = _first_frames(model, likelihood, posterior, G0, history[-1] if history else None)
+        theta, value, evals = _first_frames(model, likelihood, posterior, G0, history[-1] if history else None)
     else:
         dyn = components[-1]
         sl = model.params.slices
         G_hat, y_hat = dyn.mean_theta[sl["G"]], dyn.mean_theta[sl["y"]]
         if model.prior is None:
-            theta, _, evals = _continuation(model, posterior, dyn.mean_theta)
+            theta, value, evals = _continuation(model, posterior, dyn.mean_theta)
         else:
-            theta, _, evals = _best_of(model, posterior, _latent_starts(model, G_hat, y_hat, history))
-    value = float(posterior.logp(theta))
-    estimate = FrameEstimate(theta, value, time.perf_counter() - started, missing)
+            theta, value, evals, wide = _search(model, posterior, _latent_starts(model, G_hat, y_hat, history),
+                                                state.reference_logp)
+    reference = state.reference_logp
+    if not missing and len(history) >= 2 and np.isfinite(value):
+        reference = value if reference is None else \
+            cfg.reference_decay * reference + (1 - cfg.reference_decay) * value
+    estimate = FrameEstimate(theta, value, time.perf_counter() - started, missing, evals, wide)
     return replace(state, t=state.t + 1, history=(history + (theta,))[-2:], estimate=estimate,
-                   n_evaluations=state.n_evaluations + evals)
+                   n_evaluations=state.n_evaluations + evals, reference_logp=reference)
 
 
 def _predict_missing(model: MapModel, posterior: FramePosterior, history) -> tuple[np.ndarray, int]:
@@ -402,7 +503,7 @@ def _predict_missing(model: MapModel, posterior: FramePosterior, history) -> tup
         return start, 0
     sl = model.params.slices
     start[sl["x"]] = model.prior.infer_latent(start[sl["y"]])
-    theta, _, evals = _maximise(model, posterior, start, model.config.maxiter)
+    theta, _, evals = _local_search(model, posterior, start)
     return theta, evals
 
 
@@ -454,5 +555,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         backend="map",
         prior=getattr(model.prior, "kind", "none") if model.prior is not None else "none",
         extras={"missing_frames": np.array([t for t, e in enumerate(estimates) if e.missing], dtype=np.int64),
-                "n_evaluations": np.array(state.n_evaluations)},
+                "n_evaluations": np.array(state.n_evaluations),
+                "evaluations": np.array([e.evaluations for e in estimates], dtype=np.int64),
+                "wide_frames": np.array([t for t, e in enumerate(estimates) if e.wide], dtype=np.int64)},
     )
