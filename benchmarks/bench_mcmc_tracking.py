@@ -3,14 +3,15 @@
 Parts (``--parts``, comma-separated):
 
 - ``cost``: golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
-  from frames 82:402 (every 4th, 30 fps) with keypoints LeftLeg, RightLeg, LeftFoot, RightFoot, Head_end,
-  LeftHand, RightHand (σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + pilot +
+  from frames 82:402 (every 4th, 30 fps) with the paper's golf keypoints (``PAPER_KEYPOINTS["golf"]``: knees,
+  ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + pilot +
   emcee run), steps, max τ, min ESS, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
   of every joint coordinate and their mean width.
 - ``jobs``: the same sequence (first ``--frames`` frames) with n_jobs=1 and n_jobs=2: wall time of the
   sampling stage and the speed-up; the results must be identical.
 - ``walk``: held-out walk - prior from one cycle of 35_01 (AMC frames 0:140, 35 poses), observations of
-  trial 35_02 of cmu35WalkJog.mat (30 fps) from the side: MPJPE, coverage, interval width.
+  trial 35_02 of cmu35WalkJog.mat (30 fps) from the side, the paper's walk keypoints
+  (``PAPER_KEYPOINTS["walk"]``): MPJPE, coverage, interval width.
 - ``sbc``: simulation-based calibration on the golf prior (single frame, Gaussian root prior, no dynamics)
   with ``--draws`` (>= 200) draws: coverage of nominal 90 % intervals per quantity and pooled, and
   chi-square p-values of the rank histograms (10 bins).
@@ -40,12 +41,9 @@ import numpy as np
 
 from sgprob.inference import pose_mcmc as pm
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
-from sgprob.observations import simulate
+from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
 from sgprob.training import train_prior
-
-GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
-WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
 
 
 def data_dir() -> Path:
@@ -55,7 +53,7 @@ def data_dir() -> Path:
 def golf(frames: int):
     motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
     bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
-    obs, truth = simulate(motion, GOLF_KEYPOINTS, start=82, stop=402, step=4, layout=bundle.layout, rng=1)
+    obs, truth = simulate(motion, PAPER_KEYPOINTS["golf"], start=82, stop=402, step=4, layout=bundle.layout, rng=1)
     return bundle, _first(obs, frames), _first_truth(truth, frames)
 
 
@@ -64,7 +62,7 @@ def walk(frames: int):
     train = read_amc(data_dir() / "35" / "35_01.amc", skel)
     bundle = train_prior(train, 0, 140, 35, kind="sgplvm", latent_dim=2, rng=0)
     test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skel, trial="35_02")
-    obs, truth = simulate(test, WALK_KEYPOINTS, camera="side", step=1, layout=bundle.layout, rng=1)
+    obs, truth = simulate(test, PAPER_KEYPOINTS["walk"], camera="side", step=1, layout=bundle.layout, rng=1)
     return bundle, _first(obs, frames), _first_truth(truth, frames)
 
 
@@ -132,7 +130,7 @@ def part_sbc(args) -> dict:
     motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
     bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
     started = time.perf_counter()
-    cal = pm.calibrate(bundle, GOLF_KEYPOINTS, args.draws, rng=0, joints=["Head_end", "LeftHand", "RightFoot"],
+    cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0, joints=["Head_end", "LeftHand", "RightFoot"],
                        n_jobs=args.jobs)
     p = cal.rank_pvalues(bins=10)
     return {"draws": args.draws, "wall_s": time.perf_counter() - started,

@@ -3,11 +3,12 @@ MCMC backend when ``sgprob.inference.pose_mcmc`` exists), see docs/particle.md.
 
 Protocol (as benchmarks/bench_tracking.py, σ = 3 px Gaussian keypoint noise, 30 fps):
 - golf: SGPLVM prior from 35 poses evenly spaced over cmuGolf.bvh frames 80-399 (``train_prior``);
-  test = ``simulate`` of frames 82, 86, ..., 398 (between training poses), face-on camera, keypoints
-  LeftLeg, RightLeg, LeftFoot, RightFoot, Head_end, LeftHand, RightHand.
+  test = ``simulate`` of frames 82, 86, ..., 398 (between training poses), face-on camera, the paper's
+  golf keypoints (``observations.PAPER_KEYPOINTS["golf"]``: knees, ankles, head, hands).
 - walk: SGPLVM prior from 35 poses of one cycle of 35_01 (AMC frames 0-139); test = the cmu35WalkJog
-  sequence 35_02 (30 fps) seen from the side, keypoints ltibia, rtibia, lfemur, rfemur, thorax, head,
-  lclavicle, lhumerus, lradius.
+  sequence 35_02 (30 fps) seen from the side, the paper's walk keypoints (``PAPER_KEYPOINTS["walk"]``: ankles,
+  knees, chest, head, left shoulder, left elbow, left hand = ltibia, rtibia, lfemur, rfemur, thorax, head,
+  lclavicle, lhumerus, lwrist).
 
 Metrics: MPJPE over all skeleton joints (mm), root-relative MPJPE, coverage of the true joint coordinates by
 the [q05, q95] intervals (nominal 90 %), mean interval width (mm), steady-state time per frame (frames ≥ 2;
@@ -38,12 +39,9 @@ import numpy as np
 from sgprob.data import load_trial
 from sgprob.inference import map as map_backend
 from sgprob.inference import pose_particle
-from sgprob.observations import simulate
+from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
 from sgprob.training import train_prior
-
-GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
-WALK_KEYPOINTS = ["ltibia", "rtibia", "lfemur", "rfemur", "thorax", "head", "lclavicle", "lhumerus", "lradius"]
 
 
 def scenarios(names, walk_frames: int | None):
@@ -51,12 +49,13 @@ def scenarios(names, walk_frames: int | None):
     if "golf" in names:
         golf = load_trial("golf")
         bundle = train_prior(golf, 80, 400, 35, rng=0)
-        obs, truth = simulate(golf, GOLF_KEYPOINTS, camera="face", noise=3.0, rng=0, start=82, stop=402, step=4)
+        obs, truth = simulate(golf, PAPER_KEYPOINTS["golf"], camera="face", noise=3.0, rng=0, start=82, stop=402,
+                              step=4)
         yield "golf", bundle, obs, truth
     if "walk" in names:
         bundle = train_prior(load_trial("35_01"), 0, 140, 35, rng=0)
         test = load_trial("35walkjog:35_02")
-        obs, truth = simulate(test, WALK_KEYPOINTS, camera="side", noise=3.0, rng=0, start=0, stop=walk_frames,
+        obs, truth = simulate(test, PAPER_KEYPOINTS["walk"], camera="side", noise=3.0, rng=0, start=0, stop=walk_frames,
                               step=1)
         yield "walk-35_02", bundle, obs, truth
 

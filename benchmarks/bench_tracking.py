@@ -1,20 +1,22 @@
 """Held-out tracking benchmark of the MAP tracker (SGPLVM vs PCA vs no prior), see docs/tracking.md.
 
 Protocol: learn a prior from ONE exemplar, track *other* motion from simulated keypoints
-(σ = 3 px Gaussian noise, 30 fps), report MPJPE over all skeleton joints (mm), root-relative MPJPE
-and the worst frame.
+(σ = 3 px Gaussian noise, 30 fps; the paper's keypoints ``observations.PAPER_KEYPOINTS``), report MPJPE
+over all skeleton joints (mm), root-relative MPJPE and the worst frame. Priors: ``sgplvm`` (q = 2, the
+paper's), ``sgplvm3`` (q = 3), ``pca2``, ``pca3`` and ``none``.
 
 - golf: 35 poses evenly spaced over cmuGolf.bvh frames 80-399. Tests (all 30 fps, frames 82, 86, …,
   i.e. between training poses): ``offset`` (face-on), ``short`` (every rotation pulled toward the
   address pose, y = y_addr + 0.7 (y − y_addr)), ``scaled`` (a golfer with 5 % longer bones; the model
   keeps its own skeleton), ``az45``/``side`` (camera turned 45° / 90° about the vertical).
-- walk: 35 poses of one cycle of 35_01 (AMC frames 0-139, 120 fps); tests: other walk trials of
-  cmu35WalkJog.mat (30 fps) seen from the side and obliquely (45°).
+- walk: 35 poses evenly spaced over one cycle of 35_01 (AMC frames 0-139, 120 fps; ``--walk-poses N``
+  takes N, 140 = every frame); tests: other walk trials of cmu35WalkJog.mat (30 fps) seen from
+  the side and obliquely (45°).
 
 Run (2 cores, a few minutes per scenario)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_tracking.py --out bench.json
-    python benchmarks/bench_tracking.py --scenarios golf-offset,walk-02-side --priors sgplvm,pca3
+    python benchmarks/bench_tracking.py --scenarios golf-offset,walk-02-side --priors sgplvm3,pca3
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -46,14 +48,16 @@ from sgprob.mocap import (
     read_gpmat_mat,
 )
 from sgprob.models import PPCA, SGPLVM, PriorBundle
-from sgprob.observations import simulate
+from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
 
-GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
-# ASF joints name the END of their bone: femur end = knee, tibia end = ankle, head = top of the head,
-# wrist end = hand (the lradius end is the wrist; lwrist is the short bone wrist -> hand).
-WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "head", "lwrist", "rwrist"]
-PRIORS = ("sgplvm", "pca2", "pca3", "none")
+# "sgplvm" is the SGPLVM at q = 2 (the paper's), kept under its old name; "sgplvm3" is q = 3, to compare
+# with "pca3" at the same latent dimension.
+PRIORS = ("sgplvm", "sgplvm3", "pca2", "pca3", "none")
+LATENT_DIM = {"sgplvm": 2, "sgplvm3": 3, "pca2": 2, "pca3": 3}
+# One walk cycle of 35_01: AMC frames 0-139 at 120 fps; by default 35 poses of it are the training set.
+WALK_CYCLE_FRAMES = 140
+WALK_POSES = 35
 
 
 def data_dir() -> Path:
@@ -70,10 +74,8 @@ def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, se
         if kind == "none":
             continue
         started = time.perf_counter()
-        if kind == "sgplvm":
-            prior = SGPLVM().fit(poses, latent_dim=2, rng=seed)
-        else:
-            prior = PPCA().fit(poses, latent_dim=int(kind[3:]), rng=seed)
+        model = SGPLVM() if kind.startswith("sgplvm") else PPCA()
+        prior = model.fit(poses, latent_dim=LATENT_DIM[kind], rng=seed)
         bundles[kind] = PriorBundle(prior, motion.skeleton, layout, poses,
                                     {"fit_s": time.perf_counter() - started})
     return bundles
@@ -98,17 +100,18 @@ def golf_scenarios(kinds):
         "golf-side": (motion, 90.0),
     }
     for name, (test_motion, view) in tests.items():
-        yield name, bundles, test_motion, GOLF_KEYPOINTS, view, {"start": 82, "stop": None, "step": 4}
+        yield name, bundles, test_motion, PAPER_KEYPOINTS["golf"], view, {"start": 82, "stop": None, "step": 4}
 
 
-def walk_scenarios(kinds, trials=("35_02", "35_03")):
+def walk_scenarios(kinds, n_poses: int = WALK_POSES, trials=("35_02", "35_03")):
     skeleton = read_asf(data_dir() / "35" / "35.asf")
     exemplar = read_amc(data_dir() / "35" / "35_01.amc", skeleton)
-    bundles = train_bundles(exemplar, 0, 140, 35, kinds)
+    bundles = train_bundles(exemplar, 0, WALK_CYCLE_FRAMES, n_poses, kinds)
     for trial in trials:
         test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skeleton, trial=trial)
         for view_name, view in (("side", "side"), ("oblique", 45.0)):
-            yield f"walk-{trial[3:]}-{view_name}", bundles, test, WALK_KEYPOINTS, view, {"start": 0, "stop": None, "step": 1}
+            yield (f"walk-{trial[3:]}-{view_name}", bundles, test, PAPER_KEYPOINTS["walk"], view,
+                   {"start": 0, "stop": None, "step": 1})
 
 
 def make_camera(motion: Motion, view, frames):
@@ -159,6 +162,8 @@ def main(argv=None) -> int:
     parser.add_argument("--priors", default=",".join(PRIORS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--config", default="{}", help="JSON overrides of MapConfig fields")
+    parser.add_argument("--walk-poses", type=int, default=WALK_POSES,
+                        help=f"walk training poses, evenly spaced over the cycle ({WALK_CYCLE_FRAMES}: every frame)")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
     args = parser.parse_args(argv)
     kinds = [k for k in args.priors.split(",") if k]
@@ -178,10 +183,11 @@ def main(argv=None) -> int:
     if wanted == ["all"] or any(w.startswith("golf") for w in wanted):
         rows += run(selected(golf_scenarios(train_kinds)), kinds, config, args.seed)
     if wanted == ["all"] or any(w.startswith("walk") for w in wanted):
-        rows += run(selected(walk_scenarios(train_kinds)), kinds, config, args.seed)
+        rows += run(selected(walk_scenarios(train_kinds, args.walk_poses)), kinds, config, args.seed)
     print(markdown(rows))
     if args.out:
-        args.out.write_text(json.dumps({"config": json.loads(args.config), "rows": rows}, indent=1))
+        args.out.write_text(json.dumps({"config": json.loads(args.config), "walk_poses": args.walk_poses, "rows": rows},
+                                       indent=1))
     return 0
 
 

@@ -83,13 +83,14 @@ def cmd_train(args: argparse.Namespace) -> str:
 
 
 def cmd_simulate(args: argparse.Namespace) -> str:
-    from sgprob.observations import simulate, write_observations
+    from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
 
     motion = _load_motion(args)
     start, stop = _frame_range(args.frames)
     if args.scale != 1.0:
         motion = motion.with_skeleton(motion.skeleton.scaled(args.scale))
-    keypoints = [name.strip() for name in args.keypoints.split(",") if name.strip()]
+    preset = PAPER_KEYPOINTS.get(args.keypoints.strip())
+    keypoints = list(preset) if preset else [name.strip() for name in args.keypoints.split(",") if name.strip()]
     step = args.step if args.step is not None else max(1, round(motion.fps / OBSERVATION_FPS))
     observations, truth = simulate(
         motion,
@@ -236,7 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim = verb("simulate", cmd_simulate, "make an observation file (and ground truth) from motion capture")
     _add_motion_arguments(sim)
     sim.add_argument("--step", type=int, default=None, help="keep every K-th frame (default: down to 30 fps)")
-    sim.add_argument("--keypoints", required=True, help="comma-separated joint names")
+    sim.add_argument("--keypoints", required=True,
+                     help="comma-separated joint names, or the paper's set: 'golf' (CMU BVH: knees, ankles, head, "
+                          "hands) or 'walk' (CMU ASF: ankles, knees, chest, head, left shoulder, elbow and hand)")
     sim.add_argument("--noise", type=float, default=3.0, help="Gaussian pixel noise sigma")
     sim.add_argument("--dropout", type=float, default=0.0, help="probability that a keypoint is missing")
     sim.add_argument("--camera", choices=["face", "side"], default="face")

@@ -22,7 +22,6 @@ from pathlib import Path
 
 from sgprob.errors import DataNotFoundError
 
-GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 TRAIN_FRAMES = (80, 400)
 TRAIN_POSES = 35
 TEST_START = 82  # 30 fps from frame 82: a sampling of the swing other than the training poses'
@@ -76,7 +75,7 @@ def _golf_motion():
 def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: bool = False, rng=0) -> DemoReport:
     """Run the demo and write its report folder ``out``; return where the report is."""
     from sgprob.models import save_model
-    from sgprob.observations import simulate, write_observations
+    from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
     from sgprob.plots import plot_latent, plot_uncertainty
     from sgprob.render import render_video
     from sgprob.results import evaluate
@@ -97,8 +96,8 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
     plot_latent(priors["sgplvm"].prior, out=out / "latent.png")
 
     stop = min(settings.test_stop, motion.n_frames)
-    observations, truth = simulate(motion, GOLF_KEYPOINTS, camera="face", noise=3.0, start=TEST_START, stop=stop,
-                                   step=4, rng=rng)
+    observations, truth = simulate(motion, PAPER_KEYPOINTS["golf"], camera="face", noise=3.0, start=TEST_START,
+                                   stop=stop, step=4, rng=rng)
     write_observations(observations, out / "observations.json")
     truth.save(out / "truth.npz")
 

@@ -26,6 +26,7 @@ from .results import TrackingResult
 
 __all__ = [
     "OBSERVATIONS_FORMAT",
+    "PAPER_KEYPOINTS",
     "RootInit",
     "Observations",
     "read_observations",
@@ -35,6 +36,18 @@ __all__ = [
 ]
 
 OBSERVATIONS_FORMAT = "sgprob-observations/1"
+
+# The keypoint sets of the paper's experiments (Urtasun et al. 2005, §5), by joint name of the data sets'
+# skeletons. Golf (CMU BVH, a joint names its ORIGIN): knees = LeftLeg/RightLeg, ankles =
+# LeftFoot/RightFoot, head = Head_end (top of the head), hands = LeftHand/RightHand (where the hand
+# starts). Walk (CMU ASF, a bone names its END point): ankles = ltibia/rtibia, knees = lfemur/rfemur,
+# chest = thorax (base of the neck), head = head (top of the head), left shoulder = lclavicle, left
+# elbow = lhumerus, left hand = lwrist: the lradius end is the wrist, the lwrist end is where the hand
+# bones start (lhand and lthumb hang from it).
+PAPER_KEYPOINTS: dict[str, tuple[str, ...]] = {
+    "golf": ("LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"),
+    "walk": ("ltibia", "rtibia", "lfemur", "rfemur", "thorax", "head", "lclavicle", "lhumerus", "lwrist"),
+}
 
 
 @dataclass(frozen=True)

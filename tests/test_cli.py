@@ -196,6 +196,22 @@ def test_gpmat_default_step_gives_30fps(cases, capsys, tmp_path):
     assert len(doc["frames"]) == 102
 
 
+# The paper's keypoints (§5), spelled out here independently of sgprob.observations.PAPER_KEYPOINTS.
+@pytest.mark.parametrize(("name", "preset", "names"), [
+    ("gpmat", "walk", ["ltibia", "rtibia", "lfemur", "rfemur", "thorax", "head", "lclavicle", "lhumerus", "lwrist"]),
+    ("golf_bvh", "golf", ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]),
+])
+def test_keypoint_preset_is_the_papers_set(name, preset, names, cases, capsys, tmp_path):
+    case = cases[name]
+    by_preset, by_names = tmp_path / "preset.json", tmp_path / "names.json"
+    for keypoints, out in ((preset, by_preset), (",".join(names), by_names)):
+        code, _, err = run(capsys, "simulate", *case.cli_args(), "--keypoints", keypoints, "--out", out)
+        assert code == 0, err
+    doc = json.loads(by_preset.read_text())
+    assert doc["keypoints"] == names
+    assert doc == json.loads(by_names.read_text())
+
+
 @pytest.mark.parametrize("camera", ["face", "side"])
 @pytest.mark.parametrize("name", CASE_NAMES)
 def test_every_joint_stays_inside_the_image(name, camera, cases, capsys, tmp_path):

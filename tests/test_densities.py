@@ -21,9 +21,13 @@ from sgprob.errors import InputError
 from sgprob.logdensity import check_batch_consistency, check_gradient
 from sgprob.mocap import PoseLayout, read_amc, read_asf, read_bvh
 from sgprob.models import PPCA, SGPLVM
+from sgprob.observations import PAPER_KEYPOINTS
 
-WALK_KEYPOINTS = ["lfemur", "rfemur", "ltibia", "rtibia", "thorax", "head", "lradius", "rradius"]
-GOLF_KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
+WALK_KEYPOINTS = PAPER_KEYPOINTS["walk"]
+# The lwrist keypoint lies on the axis of its own ry channel: that gradient component is zero up to round-off
+# (~1e-10 against components of order 1), which the default atol (1e-6) would count as a 1e-4 relative
+# error. With 1e-4 a near-zero component may still be off by only 1e-9 absolute under the 1e-5 bound.
+IMAGE_GRAD_ATOL = 1e-4
 
 
 @pytest.fixture(scope="module", params=["walk", "golf"])
@@ -36,7 +40,7 @@ def scene(request, cmu_dir):
     else:
         motion = read_bvh(cmu_dir / "golf" / "cmuGolf.bvh").frames(80, 400, 8)
         skeleton = motion.skeleton
-        names = GOLF_KEYPOINTS
+        names = PAPER_KEYPOINTS["golf"]
     layout = PoseLayout.from_motion(motion)
     camera = Camera.preset("face", motion.positions(), skeleton)
     return skeleton, layout, camera, skeleton.indices(names), motion.channels
@@ -89,7 +93,7 @@ def test_reprojection_gradient_and_batch(scene, robust):
     lik = ReprojectionLikelihood(skeleton, layout, camera, kidx, uv, conf, sigma=3.0, robust=robust,
                                  params=params)
     theta = _theta(layout, channels, 5, latent=[0.3, -0.2])
-    assert check_gradient(lik, theta) < 1e-5
+    assert check_gradient(lik, theta, atol=IMAGE_GRAD_ATOL) < 1e-5
     # The latent block does not enter the image term.
     assert np.all(lik.logp_and_grad(theta)[1][params.slices["x"]] == 0)
     thetas = np.array([_theta(layout, channels, t, latent=[0.0, 0.0]) for t in range(0, 12, 3)])
@@ -131,7 +135,7 @@ def test_missing_keypoints_are_skipped(scene):
     assert lik.n_visible == len(kidx) - 2
     assert lik.logp(theta) == pytest.approx(partial.logp(theta), rel=1e-12)
     assert lik.logp(theta) < full.logp(theta)
-    assert check_gradient(lik, theta) < 1e-5
+    assert check_gradient(lik, theta, atol=IMAGE_GRAD_ATOL) < 1e-5
     none = ReprojectionLikelihood(skeleton, layout, camera, kidx, np.full_like(uv, np.nan), conf)
     value, grad = none.logp_and_grad(theta)
     assert value == 0.0 and not grad.any()
