@@ -1,5 +1,5 @@
-"""Held-out comparison of the particle filter (100 / 1000 / 10000 particles) with the MAP tracker (and the
-MCMC backend when ``sgprob.inference.pose_mcmc`` exists), see docs/particle.md.
+"""Held-out comparison of the particle filter (100 / 1000 / 10000 particles, optionally with resample-move
+steps) with the MAP tracker and the MCMC backend, see docs/particle.md.
 
 Protocol (as benchmarks/bench_tracking.py, σ = 3 px Gaussian keypoint noise, 30 fps):
 - golf: SGPLVM prior from 35 poses evenly spaced over cmuGolf.bvh frames 80-399 (``train_prior``);
@@ -17,7 +17,7 @@ frames 0-1 include the guiding MAP fits), mean ESS and resampling rate. Particle
 
 Run (single BLAS thread, data from ``$SGPROB_DATA_DIR``, default ``/work/shared/data/cmu``)::
 
-    PYTHONPATH=. python benchmarks/bench_pf_tracking.py --out pf_bench.json
+    PYTHONPATH=. python benchmarks/bench_pf_tracking.py --move-steps 0,5 --out pf_bench.json
     PYTHONPATH=. python benchmarks/bench_pf_tracking.py --scenarios golf --particles 1000 --seeds 0 --backends pf
 """
 
@@ -29,7 +29,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
@@ -72,20 +71,21 @@ def metrics_row(truth, result, wall_s: float) -> dict:
         "ms_per_frame": 1000.0 * float(steady.mean()) if steady is not None else 1000.0 * wall_s / result.n_frames,
         "wall_s": wall_s,
     }
-    if "ess" in result.extras:
+    if "ess" in result.extras:   # PF: before resampling; MCMC: per frame, min over dimensions
         row["mean_ess"] = float(np.mean(result.extras["ess"]))
+    if "resampled" in result.extras:
         row["resample_rate"] = float(np.mean(result.extras["resampled"]))
     return row
 
 
-def run(names, particle_counts, seeds, which, walk_frames, log=print) -> list[dict]:
+def run(names, particle_counts, seeds, which, walk_frames, move_steps=(0,), log=print) -> list[dict]:
     rows = []
     for name, bundle, obs, truth in scenarios(names, walk_frames):
         log(f"# {name}: {obs.uv.shape[0]} frames, {len(obs.keypoints)} keypoints")
-        backends = [(b, None) for b in ("map", "mcmc") if b in which]
-        backends += [("pf", n) for n in particle_counts] if "pf" in which else []
-        for backend, n in backends:
-            for seed in (seeds if backend != "map" else [0]):
+        backends = [(b, None, 0) for b in ("map", "mcmc") if b in which]
+        backends += [("pf", n, k) for k in move_steps for n in particle_counts] if "pf" in which else []
+        for backend, n, moves in backends:
+            for seed in (seeds if backend == "pf" else [0]):
                 started = time.perf_counter()
                 if backend == "map":
                     result = map_backend.track(bundle, obs)
@@ -94,8 +94,9 @@ def run(names, particle_counts, seeds, which, walk_frames, log=print) -> list[di
 
                     result = track_mcmc(bundle, obs, rng=seed)
                 else:
-                    result = pose_particle.track(bundle, obs, rng=seed, n_particles=n)
-                row = {"scenario": name, "backend": backend, "particles": n, "seed": seed,
+                    result = pose_particle.track(bundle, obs, rng=seed, n_particles=n,
+                                                 config=pose_particle.PFConfig(move_steps=moves))
+                row = {"scenario": name, "backend": backend, "particles": n, "move_steps": moves, "seed": seed,
                        **metrics_row(truth, result, time.perf_counter() - started)}
                 rows.append(row)
                 log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}))
@@ -103,13 +104,13 @@ def run(names, particle_counts, seeds, which, walk_frames, log=print) -> list[di
 
 
 def markdown(rows: list[dict]) -> str:
-    """One line per (scenario, backend, particles): mean ± sd over seeds."""
-    header = ("| scenario | backend | particles | seeds | MPJPE (mm) | root-rel. (mm) | coverage 90 % | "
+    """One line per (scenario, backend, particles, move steps): mean ± sd over seeds."""
+    header = ("| scenario | backend | particles | moves | seeds | MPJPE (mm) | root-rel. (mm) | coverage 90 % | "
               "width (mm) | ms/frame | mean ESS |")
-    lines = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [header, "|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = []
     for r in rows:
-        key = (r["scenario"], r["backend"], r["particles"])
+        key = (r["scenario"], r["backend"], r["particles"], r["move_steps"])
         if key not in keys:
             keys.append(key)
 
@@ -120,9 +121,9 @@ def markdown(rows: list[dict]) -> str:
         return fmt.format(np.nanmean(v)) + (f" ± {fmt.format(np.nanstd(v))}" if len(v) > 1 else "")
 
     for key in keys:
-        group = [r for r in rows if (r["scenario"], r["backend"], r["particles"]) == key]
+        group = [r for r in rows if (r["scenario"], r["backend"], r["particles"], r["move_steps"]) == key]
         get = lambda k, group=group: [g.get(k, float("nan")) for g in group]
-        lines.append(f"| {key[0]} | {key[1]} | {key[2] or '-'} | {len(group)} | {cell(get('mpjpe_mm'), '{:.0f}')} | "
+        lines.append(f"| {key[0]} | {key[1]} | {key[2] or '-'} | {key[3] if key[1] == 'pf' else '-'} | {len(group)} | {cell(get('mpjpe_mm'), '{:.0f}')} | "
                      f"{cell(get('root_relative_mpjpe_mm'), '{:.0f}')} | {cell(get('coverage_90'), '{:.2f}')} | "
                      f"{cell(get('mean_interval_width_mm'), '{:.0f}')} | {cell(get('ms_per_frame'), '{:.0f}')} | "
                      f"{cell(get('mean_ess'), '{:.0f}')} |")
@@ -135,25 +136,23 @@ def main(argv=None) -> int:
     parser.add_argument("--particles", default="100,1000,10000")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--walk-frames", type=int, default=None, help="track only the first N walk frames")
-    parser.add_argument("--backends", default=None,
-                        help="comma-separated of map, mcmc, pf (default: all; mcmc only if sgprob.inference.pose_mcmc exists)")
+    parser.add_argument("--backends", default="map,mcmc,pf", help="comma-separated of map, mcmc, pf")
+    parser.add_argument("--move-steps", default="0", help="comma-separated resample-move steps of the PF rows")
     parser.add_argument("--out", help="write the rows as JSON")
     args = parser.parse_args(argv)
     names = [s for s in args.scenarios.split(",") if s]
     unknown = set(names) - {"golf", "walk"}
     if unknown:
         parser.error(f"unknown scenarios {sorted(unknown)}")
-    if args.backends is None:
-        which = ["map", "pf"] + (["mcmc"] if importlib.util.find_spec("sgprob.inference.pose_mcmc") else [])
-    else:
-        which = [b for b in args.backends.split(",") if b]
+    which = [b for b in args.backends.split(",") if b]
     if set(which) - {"map", "mcmc", "pf"}:
         parser.error(f"unknown backends {sorted(set(which) - {'map', 'mcmc', 'pf'})}")
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1):
         rows = run(names, [int(n) for n in args.particles.split(",") if n],
-                   [int(s) for s in args.seeds.split(",") if s], which, args.walk_frames)
+                   [int(s) for s in args.seeds.split(",") if s], which, args.walk_frames,
+                   [int(k) for k in args.move_steps.split(",") if k])
     print(markdown(rows))
     if args.out:
         with open(args.out, "w") as fh:
