@@ -172,8 +172,10 @@ def test_simulation_based_calibration(pca_bundle):
     version is benchmarks/bench_mcmc_tracking.py.
     """
     n = 30
+    # max_steps = 600 (instead of 5000) keeps the test short; 32 walkers (instead of 16) keep the ESS of
+    # such a truncated run above 200 (the default run lasts 50 τ steps: ESS ≈ 16 · 50 ≈ 800).
     cal = pm.calibrate(pca_bundle, KEYPOINTS, n, rng=11, n_jobs=2, joints=["Head_end", "LeftHand"],
-                       config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600))
+                       config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600, n_walkers=32))
     lo, hi = binom.ppf(0.001, n, 0.9) / n, binom.ppf(0.999, n, 0.9) / n
     cov = cal.coverage()
     assert np.all((cov >= lo) & (cov <= hi)), dict(zip(cal.names, cov))

@@ -97,7 +97,7 @@ class McmcConfig:
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
     variance_weight: float = 1.0
     pilot_walkers: int | None = None
-    n_walkers: int | None = 32
+    n_walkers: int | None = 16
     init_scale: float = 0.1
     independence_weight: float = 0.9
     proposal_df: float = 30.0
@@ -234,8 +234,8 @@ class StudentIndependenceMove(emcee.moves.Move):
 
     The proposals do not depend on the walkers' positions, so the move draws them for ``block_steps``
     steps at once and evaluates their log density in one batched call (emcee's ``compute_log_prob``,
-    vectorised): the image term costs ~15 µs per point in large batches but ~3 ms per call for one
-    ensemble, dominated by the per-joint Python overhead. Only the accept/reject is done step by step.
+    vectorised): a small call's cost is dominated by the per-joint Python overhead of the kinematics.
+    Only the accept/reject is done step by step.
     The chain is the one per-step proposals would give; only the order of the random draws differs.
     Proposals left over when the run stops are discarded. Draws come from emcee's RandomState.
     """
