@@ -588,7 +588,7 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     reprojection likelihood (sigma_px) + PosePrior (variance_weight 1) + the Gaussian root prior.
     The sampler starts from the training pose (root at ``root``) with the highest posterior value, as the
     MAP tracker's first frame does, then :func:`sample_frame` refines the mode and samples. Ranks use L
-    walkers of the final ensemble (near-independent draws). Draws are spread over ``n_jobs`` processes.
+    retained draws evenly spaced over the chain (near-independent). Draws are spread over ``n_jobs`` processes.
 
     ``camera`` default: the 'face' preset on the training motion; ``root`` default: the first training
     root; ``joints`` default: the keypoints.
@@ -662,11 +662,12 @@ def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
         starts = params.pack(G=np.broadcast_to(job.root, (len(job.train_y), 6)), y=job.train_y, x=job.train_x)
         start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
         fs = sample_frame(posterior, start, prior, params, job.config, rng)
-        final = fs.final_theta
-        last = final[rng.choice(len(final), size=min(job.L, len(final)), replace=False)]
+        # Rank draws: L retained draws evenly spaced over the walker-major chain, i.e. ~L/W per walker,
+        # many τ apart (each walker keeps ~100 draws thinned by τ/2): near-independent, and L can exceed
+        # the number of walkers, which a rank histogram of 10 bins needs.
+        pick = np.linspace(0, len(fs.theta) - 1, min(job.L, len(fs.theta))).round().astype(np.intp)
         _, qt = calibration_quantities(skeleton, layout, params, truth[None], job.joints)
-        _, qd = calibration_quantities(skeleton, layout, params, last, job.joints)
         _, qs = calibration_quantities(skeleton, layout, params, fs.theta, job.joints)
         lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
-        return (np.sum(qd < qt, axis=0), (qt[0] >= lo) & (qt[0] <= hi), float(np.min(fs.ess)), fs.runtime_s,
-                len(final))
+        return (np.sum(qs[pick] < qt, axis=0), (qt[0] >= lo) & (qt[0] <= hi), float(np.min(fs.ess)),
+                fs.runtime_s, len(pick))
