@@ -98,6 +98,8 @@ AMC_CASES = {
     "duplicate bone": (set_line(AMC, 6, "leg 1 2"), 6, "given twice"),
     "skipped frame": (set_line(AMC, 8, "3"), 8, "frame number 3 follows frame 1"),
     "data before frame": (set_line(AMC, 3, "root 1 2 3 4 5 6"), 3, "before the first frame"),
+    # str.isdigit() accepts superscript digits, which int() rejects (found by hypothesis).
+    "superscript frame number": (set_line(AMC, 3, "\u00b9"), 3, "before the first frame"),
     "no frames": (":FULLY-SPECIFIED\n:DEGREES\n", 2, "no frames"),
     "truncated frame": ("\n".join(AMC_LINES[:10]) + "\n", 10, "frame 2 .*missing bones: head, spine"),
     "keyword after data": (set_line(AMC, 8, ":RADIANS"), 8, "after frame data"),

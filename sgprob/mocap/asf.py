@@ -364,7 +364,7 @@ def read_amc(path, skeleton: Skeleton, fps: float = 120.0) -> Motion:
             elif kw != ":FULLY-SPECIFIED":
                 raise FormatError(f"unknown AMC keyword {toks[0]!r}", path=path, line=ln)
             continue
-        if len(toks) == 1 and toks[0].isdigit():
+        if len(toks) == 1 and toks[0].isascii() and toks[0].isdigit():  # "¹".isdigit() is True
             n = int(toks[0])
             if current is not None:
                 close_frame(ln)
