@@ -39,13 +39,13 @@ dynamics prediction.
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import minimize
 
+from sgprob.blas import single_blas_thread
 from sgprob.densities import (
     FramePosterior,
     PosePrior,
@@ -507,16 +507,6 @@ def _predict_missing(model: MapModel, posterior: FramePosterior, history) -> tup
     return theta, evals
 
 
-def _single_blas_thread():
-    """One BLAS thread while tracking: L-BFGS-B's vector operations on ~70 numbers are slowed down
-    several-fold (measured 5x on 2 busy cores) by multi-threaded BLAS synchronisation."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
-
-
 def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool = False,
           config: MapConfig | None = None):
     """Track every frame of ``observations`` with the MAP backend -> :class:`TrackingResult`.
@@ -534,7 +524,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         from tqdm import tqdm
         frames = tqdm(frames, desc="map", unit="frame")
     estimates = []
-    with _single_blas_thread():
+    with single_blas_thread():
         for t in frames:
             state = step(state, uv[t], conf[t])
             estimates.append(state.estimate)

@@ -34,7 +34,6 @@ forward kinematics as per-joint column updates vectorised over walkers (``densit
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass, field, replace
 
@@ -42,12 +41,8 @@ import emcee
 import numpy as np
 from scipy.optimize import minimize
 
-from sgprob.densities import (
-    FramePosterior,
-    PosePrior,
-    ReprojectionLikelihood,
-    SecondOrderDynamics,
-)
+from sgprob.blas import single_blas_thread
+from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
@@ -76,10 +71,10 @@ class McmcConfig:
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
     pilot_walkers: ensemble size of the pilot (default ``2·dim + 2``, enough for DEMove and for the
         covariance estimate of the refitted proposal).
-    n_walkers: walkers kept for the sampling run (the first of the pilot's; None: all). Fewer than
-        ``2·dim`` run the independence move alone.
+    n_walkers: walkers kept for the sampling run (the first of the pilot's; None: all). With fewer
+        than ``2·dim`` the local move is a Gaussian random walk instead of DEMove (:func:`_moves`).
     init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
-    independence_weight: probability of the Student-t independence move at a step (else DEMove).
+    independence_weight: probability of the Student-t independence move at a step (else the local move).
     proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
@@ -416,18 +411,9 @@ class _FrameSummary:
     runtime_s: float
 
 
-def _single_blas_thread():
-    """One BLAS thread: the sampler's small array operations only lose to thread synchronisation."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
-
-
 def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
     """Sample one frame and reduce the draws to what the result file needs (runs in a worker)."""
-    with _single_blas_thread():
+    with single_blas_thread():
         model, cfg = job.model, job.config
         posterior = map_backend.frame_posterior(model, job.uv, job.confidence, job.history, cfg.variance_weight,
                                                 job.extra)
@@ -488,7 +474,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         frames = tqdm(frames, desc="map pass", unit="frame")
     jobs, map_times, missing = [], [], []
     box = () if model.prior is not None else (_no_prior_box(model, config),)
-    with _single_blas_thread():
+    with single_blas_thread():
         for t in frames:
             history = state.history
             state = map_backend.step(state, uv[t], conf[t])
@@ -647,7 +633,7 @@ class _CalibrationJob:
 def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
     """One draw of :func:`calibrate`: ``(ranks (m,), inside (m,), min ESS, runtime, walkers)``."""
     prior, params, skeleton, layout = job.prior, job.params, job.skeleton, job.layout
-    with _single_blas_thread():
+    with single_blas_thread():
         x = rng.standard_normal(prior.latent_dim)
         y = prior.sample_pose(x, rng)
         G = job.root + job.sd_G * rng.standard_normal(6)

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.special import logsumexp
 
+from sgprob.blas import single_blas_thread
 from sgprob.densities import PosePrior, ReprojectionLikelihood, frame_layout
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
@@ -514,13 +515,6 @@ def _to_phi(model: PFModel, theta: np.ndarray) -> np.ndarray:
     return phi
 
 
-def _single_blas_thread():
-    """One BLAS thread: the batched products are small (N x ~35), and the target is one core."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1, user_api="blas")
-
-
 def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool = False,
           n_particles: int | None = None, config: PFConfig | None = None):
     """Track every frame of ``observations`` with the particle filter -> :class:`TrackingResult`.
@@ -543,7 +537,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         from tqdm import tqdm
         frames = tqdm(frames, desc=f"pf ({config.n_particles} particles)", unit="frame")
     summaries = []
-    with _single_blas_thread():
+    with single_blas_thread():
         for t in frames:
             state, frame = step(state, uv[t], conf[t], rng)
             summaries.append(frame)

@@ -13,19 +13,11 @@ both priors behave identically for the trackers.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 from scipy.optimize import minimize
-from threadpoolctl import ThreadpoolController
 
+from sgprob.blas import single_blas_thread
 from sgprob.errors import InputError
-
-
-@lru_cache(maxsize=1)
-def _blas_controller() -> ThreadpoolController:
-    # Scanning the loaded libraries costs ~1-4 ms; infer_latent runs once per tracked frame.
-    return ThreadpoolController()
 
 
 def as_generator(rng) -> np.random.Generator:
@@ -204,7 +196,7 @@ class LatentPrior:
             L, gx, _ = self._nll_grad(flat.reshape(shape), y2)
             return L.sum(), gx.ravel()
 
-        with _blas_controller().limit(limits=1, user_api="blas"):
+        with single_blas_thread():
             res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B",
                            options={"maxiter": maxiter, "gtol": 1e-6 * len(x0)})
         return res.x.reshape(shape)

@@ -16,8 +16,8 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from sgprob.blas import single_blas_thread
 from sgprob.errors import InputError
 from sgprob.models.base import LatentPrior, as_generator, check_training_poses
 from sgprob.models.sgplvm import DEFAULT_SCALE_FLOOR
@@ -59,7 +59,7 @@ class PPCA(LatentPrior):
         if scale == "std":
             W = 1.0 / np.sqrt(Y.std(0) ** 2 + scale_floor ** 2)
         Ys = ((Y - self.mean) * W)[:, keep]
-        with threadpool_limits(limits=1, user_api="blas"):
+        with single_blas_thread():
             _, S, Vt = np.linalg.svd(Ys, full_matrices=False)
         lam = np.zeros(keep.sum())
         lam[:len(S)] = S ** 2 / N

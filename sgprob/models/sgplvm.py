@@ -42,8 +42,8 @@ import numpy as np
 from scipy.linalg import cho_solve
 from scipy.linalg.lapack import dpotri
 from scipy.optimize import minimize
-from threadpoolctl import threadpool_limits
 
+from sgprob.blas import single_blas_thread
 from sgprob.errors import InputError
 from sgprob.models.base import LatentPrior, as_generator, check_training_poses
 
@@ -206,7 +206,7 @@ class SGPLVM(LatentPrior):
         """
         # Small dense problems: multi-threaded BLAS only adds contention (the golf fit measured
         # 13x slower on 2 busy cores), so the whole fit runs single-threaded.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with single_blas_thread():
             return self._fit(Y, latent_dim, active_set, rng, schedule, scale_floor, noise_floor,
                              min_separation, n_outer, maxiter, min_std)
 
