@@ -2,19 +2,20 @@
 
 Parts (``--parts``, comma-separated):
 
-- ``cost``: golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
+- ``cost``: for both histories (``McmcConfig.history``), golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
   from frames 82:402 (every 4th, 30 fps) with the paper's golf keypoints (``PAPER_KEYPOINTS["golf"]``: knees,
   ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + pilot +
   emcee run), steps, max τ, min ESS, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
   of every joint coordinate and their mean width.
-- ``jobs``: the same sequence (first ``--frames`` frames) with n_jobs=1 and n_jobs=2: wall time of the
-  sampling stage and the speed-up; the results must be identical.
+- ``jobs``: the same sequence (first ``--frames`` frames, ``history="map"``, whose frames are independent)
+  with n_jobs=1 and n_jobs=2: wall time of the sampling stage and the speed-up; the results must be identical.
 - ``walk``: held-out walk - prior from one cycle of 35_01 (AMC frames 0:140, 35 poses), observations of
   trial 35_02 of cmu35WalkJog.mat (30 fps) from the side, the paper's walk keypoints
   (``PAPER_KEYPOINTS["walk"]``): MPJPE, coverage, interval width.
 - ``sbc``: simulation-based calibration on the golf prior (single frame, Gaussian root prior, no dynamics)
   with ``--draws`` (>= 200) draws: coverage of nominal 90 % intervals per quantity and pooled, and
-  chi-square p-values of the rank histograms (10 bins).
+  chi-square p-values of the rank histograms (10 bins); for each latent density of ``--latent``
+  (``isotropic``: eq. 5's N(0, I); ``training``: N(0, I) times a kernel density on the training latents).
 
 Run (2 cores)::
 
@@ -99,10 +100,12 @@ def summarise(result, truth) -> dict:
 
 def part_cost(args) -> dict:
     bundle, obs, truth = golf(args.frames)
-    started = time.perf_counter()
-    result = pm.track(bundle, obs, rng=0, n_jobs=1)
-    out = summarise(result, truth)
-    out["wall_s"] = time.perf_counter() - started
+    out = {}
+    for history in ("gaussian", "map"):
+        started = time.perf_counter()
+        result = pm.track(bundle, obs, rng=0, n_jobs=1, config=pm.McmcConfig(history=history))
+        out[history] = summarise(result, truth)
+        out[history]["wall_s"] = time.perf_counter() - started
     return out
 
 
@@ -112,7 +115,7 @@ def part_jobs(args) -> dict:
     results = {}
     for n in (1, 2):
         started = time.perf_counter()
-        results[n] = pm.track(bundle, obs, rng=0, n_jobs=n)
+        results[n] = pm.track(bundle, obs, rng=0, n_jobs=n, config=pm.McmcConfig(history="map"))
         walls[n] = time.perf_counter() - started
     map_total = float(np.sum(results[1].extras["map_runtime_s"]))
     s1, s2 = walls[1] - map_total, walls[2] - map_total
@@ -123,22 +126,34 @@ def part_jobs(args) -> dict:
 
 def part_walk(args) -> dict:
     bundle, obs, truth = walk(args.frames)
-    return summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs), truth)
+    return {history: summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs, config=pm.McmcConfig(history=history)),
+                               truth) for history in ("gaussian", "map")}
 
 
 def part_sbc(args) -> dict:
     motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
     bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
-    started = time.perf_counter()
-    cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0, joints=["Head_end", "LeftHand", "RightFoot"],
-                       n_jobs=args.jobs)
-    p = cal.rank_pvalues(bins=10)
-    return {"draws": args.draws, "wall_s": time.perf_counter() - started,
-            "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
-            "coverage_90_pooled": float(cal.inside.mean()),
-            "rank_chi2_p": dict(zip(cal.names, p.round(4).tolist())),
-            "min_rank_p": float(p.min()), "ess_min": float(cal.ess.min()),
-            "sampling_s_per_draw": float(cal.runtime_s.mean())}
+    out = {}
+    for latent in args.latent.split(","):
+        started = time.perf_counter()
+        cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0,
+                           joints=["Head_end", "LeftHand", "RightFoot"], n_jobs=args.jobs, latent=latent)
+        p = cal.rank_pvalues(bins=10)
+        out[latent] = {"draws": args.draws, "wall_s": time.perf_counter() - started,
+                       "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
+                       "coverage_90_pooled": float(cal.inside.mean()),
+                       "rank_chi2_p": dict(zip(cal.names, p.round(4).tolist())),
+                       "min_rank_p": float(p.min()), "ess_min": float(cal.ess.min()),
+                       "sampling_s_per_draw": float(cal.runtime_s.mean()),
+                       "converged_fraction": float(cal.converged.mean()),
+                       # Acceptance and latent coverage near / away from the training latents (σ²(x) of the truth).
+                       "by_truth_variance": {
+                           name: {"draws": int(sel.sum()),
+                                  "median_acceptance": float(np.median(cal.acceptance[sel])) if sel.any() else None,
+                                  "converged_fraction": float(cal.converged[sel].mean()) if sel.any() else None}
+                           for name, sel in (("sigma2<0.01", cal.truth_variance < 0.01),
+                                             ("sigma2>=0.01", cal.truth_variance >= 0.01))}}
+    return out
 
 
 PARTS = {"cost": part_cost, "jobs": part_jobs, "walk": part_walk, "sbc": part_sbc}
@@ -150,6 +165,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--draws", type=int, default=200)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--latent", default="isotropic,training",
+                        help="latent densities of the sbc part (pose_mcmc.calibrate's latent)")
     parser.add_argument("--out", default="bench_mcmc_tracking.json")
     args = parser.parse_args()
     report = {}

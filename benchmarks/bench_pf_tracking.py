@@ -1,5 +1,6 @@
 """Held-out comparison of the particle filter (100 / 1000 / 10000 particles, optionally with resample-move
-steps) with the MAP tracker and the MCMC backend, see docs/particle.md.
+steps) with the MAP tracker and the MCMC backend (history = the MAP estimates, eq. 9, or a Gaussian
+propagated from the draws: backends ``mcmc`` and ``mcmc-gaussian``), see docs/particle.md.
 
 Protocol (as benchmarks/bench_tracking.py, σ = 3 px Gaussian keypoint noise, 30 fps):
 - golf: SGPLVM prior from 35 poses evenly spaced over cmuGolf.bvh frames 80-399 (``train_prior``);
@@ -82,17 +83,18 @@ def run(names, particle_counts, seeds, which, walk_frames, move_steps=(0,), log=
     rows = []
     for name, bundle, obs, truth in scenarios(names, walk_frames):
         log(f"# {name}: {obs.uv.shape[0]} frames, {len(obs.keypoints)} keypoints")
-        backends = [(b, None, 0) for b in ("map", "mcmc") if b in which]
+        backends = [(b, None, 0) for b in ("map", "mcmc", "mcmc-gaussian") if b in which]
         backends += [("pf", n, k) for k in move_steps for n in particle_counts] if "pf" in which else []
         for backend, n, moves in backends:
             for seed in (seeds if backend == "pf" else [0]):
                 started = time.perf_counter()
                 if backend == "map":
                     result = map_backend.track(bundle, obs)
-                elif backend == "mcmc":
-                    from sgprob.inference.pose_mcmc import track as track_mcmc
+                elif backend.startswith("mcmc"):
+                    from sgprob.inference import pose_mcmc
 
-                    result = track_mcmc(bundle, obs, rng=seed)
+                    history = "gaussian" if backend == "mcmc-gaussian" else "map"   # "mcmc": eq. 9 as printed
+                    result = pose_mcmc.track(bundle, obs, rng=seed, config=pose_mcmc.McmcConfig(history=history))
                 else:
                     result = pose_particle.track(bundle, obs, rng=seed, n_particles=n,
                                                  config=pose_particle.PFConfig(move_steps=moves))
@@ -136,7 +138,9 @@ def main(argv=None) -> int:
     parser.add_argument("--particles", default="100,1000,10000")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--walk-frames", type=int, default=None, help="track only the first N walk frames")
-    parser.add_argument("--backends", default="map,mcmc,pf", help="comma-separated of map, mcmc, pf")
+    parser.add_argument("--backends", default="map,mcmc,mcmc-gaussian,pf",
+                        help="comma-separated of map, mcmc (history = MAP estimates, eq. 9), mcmc-gaussian "
+                             "(history = a Gaussian propagated from the draws), pf")
     parser.add_argument("--move-steps", default="0", help="comma-separated resample-move steps of the PF rows")
     parser.add_argument("--out", help="write the rows as JSON")
     args = parser.parse_args(argv)
@@ -145,8 +149,9 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown scenarios {sorted(unknown)}")
     which = [b for b in args.backends.split(",") if b]
-    if set(which) - {"map", "mcmc", "pf"}:
-        parser.error(f"unknown backends {sorted(set(which) - {'map', 'mcmc', 'pf'})}")
+    known = {"map", "mcmc", "mcmc-gaussian", "pf"}
+    if set(which) - known:
+        parser.error(f"unknown backends {sorted(set(which) - known)}")
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1):

@@ -124,6 +124,12 @@ def cmd_track(args: argparse.Namespace) -> str:
         from sgprob.inference.pose_particle import PFConfig
 
         config = PFConfig(move_steps=args.move_steps)
+    if args.history is not None:
+        if args.backend != "mcmc":
+            raise InputError("--history applies to --backend mcmc only")
+        from sgprob.inference.pose_mcmc import McmcConfig
+
+        config = McmcConfig(history=args.history)
     bundle = load_model(args.model)
     observations = read_observations(args.observations, skeleton=bundle.skeleton)
     result = track(
@@ -265,7 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("--particles", type=int, default=1000, help="particle-filter size")
     trk.add_argument("--move-steps", type=int, default=0,
                      help="pf: random-walk Metropolis steps per particle and frame (resample-move; 0: off)")
-    trk.add_argument("--jobs", type=int, default=1, help="worker processes (mcmc)")
+    trk.add_argument("--history", choices=["gaussian", "map"], default=None,
+                     help="mcmc: condition each frame on a Gaussian propagated from the previous frames' draws "
+                          "(default) or on their MAP estimates (eq. 9)")
+    trk.add_argument("--jobs", type=int, default=1,
+                     help="worker processes (mcmc with --history map, whose frames are independent)")
     trk.add_argument("--seed", type=int, default=0)
     trk.add_argument("--out", type=Path, required=True)
 

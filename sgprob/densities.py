@@ -28,6 +28,7 @@ from sgprob.logdensity import as_thetas as _as_thetas
 
 __all__ = [
     "FramePosterior",
+    "GaussianPrediction",
     "LogDensity",
     "ParameterLayout",
     "PosePrior",
@@ -631,6 +632,63 @@ class SecondOrderDynamics:
     def logp_batch(self, thetas) -> np.ndarray:
         z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma
         return -0.5 * np.sum(z ** 2, axis=1)
+
+
+class GaussianPrediction:
+    """``log N([G, y]; mean, cov)`` (unnormalised): a predictive density of the frame's root and pose.
+
+    The dynamics of eq. 11 with the previous frames' uncertainty integrated out
+    (:mod:`sgprob.inference.history`): with the history Gaussian rather than known, the prediction's
+    covariance is the dynamics noise plus the propagated history covariance, a full ``(6+D, 6+D)`` matrix.
+
+    Parameters
+    ----------
+    mean: ``(6+D,)``; cov: ``(6+D, 6+D)`` symmetric positive definite.
+    params: the :class:`ParameterLayout` of θ.
+    """
+
+    def __init__(self, mean, cov, params: ParameterLayout):
+        sl_G, sl_y, _ = _blocks(params)
+        self.params = params
+        self.dim = params.size
+        self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
+        n = len(self._gy)
+        self.mean = np.asarray(mean, dtype=float)
+        cov = np.asarray(cov, dtype=float)
+        if self.mean.shape != (n,) or cov.shape != (n, n):
+            raise InputError(f"mean must be ({n},) and cov ({n}, {n}), got {self.mean.shape} and {cov.shape}")
+        if not (np.all(np.isfinite(self.mean)) and np.all(np.isfinite(cov))):
+            raise InputError("mean and cov must be finite")
+        try:
+            chol = np.linalg.cholesky(0.5 * (cov + cov.T))
+        except np.linalg.LinAlgError:
+            raise InputError("cov must be positive definite") from None
+        self.cov = cov
+        # Whitening z = L^-1 (θ − mean) as one matrix: the batched value is then a single matmul.
+        self._white = np.linalg.inv(chol)
+        self.precision = self._white.T @ self._white
+
+    def logp(self, theta) -> float:
+        z = self._white @ (_as_theta(theta, self.dim)[self._gy] - self.mean)
+        return -0.5 * float(z @ z)
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        r = _as_theta(theta, self.dim)[self._gy] - self.mean
+        pr = self.precision @ r
+        grad = np.zeros(self.dim)
+        grad[self._gy] = -pr
+        return -0.5 * float(r @ pr), grad
+
+    def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(logp, grad (dim,), curvature (dim, dim))``; the curvature (the precision) is exact."""
+        value, grad = self.logp_and_grad(theta)
+        curvature = np.zeros((self.dim, self.dim))
+        curvature[np.ix_(self._gy, self._gy)] = self.precision
+        return value, grad, curvature
+
+    def logp_batch(self, thetas) -> np.ndarray:
+        z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) @ self._white.T
+        return -0.5 * np.sum(z * z, axis=1)
 
 
 class FramePosterior:

@@ -3,6 +3,8 @@ simulation-based calibration on a small prior, and the tracker end to end (resul
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import emcee
 import numpy as np
 import pytest
@@ -133,14 +135,108 @@ def test_independence_move_samples_a_gaussian(moves):
     rng = np.random.default_rng(2)
     A = rng.standard_normal((3, 3))
     target = GaussianLogDensity(np.array([0.5, -0.3, 0.2]), 0.25 * (A @ A.T / 3 + np.eye(3)))
-    config = pm.McmcConfig(independence_weight=1.0 if moves == "independence" else 0.7, proposal_df=5.0,
-                           proposal_scale=2.0)
+    config = pm.McmcConfig(independence_weight=1.0 if moves == "independence" else 0.7, latent_weight=0.0,
+                           proposal_df=5.0, proposal_scale=2.0)
     state = mcmc.init(target, np.zeros(3), scale=0.5, n_walkers=8, rng=3)
     res = mcmc.run(state, target, min_steps=500, max_steps=20000, moves=pm._moves(config, 8, 3))
     assert res.converged
     se = np.sqrt(np.diag(target.cov) / res.ess)
     assert np.all(np.abs(res.samples.mean(0) - target.mean) < 5 * se)
     np.testing.assert_allclose(np.cov(res.samples.T), target.cov, atol=0.1 * np.abs(target.cov).max())
+
+
+class _CurvedPrior:
+    """A 1-D pose model ``y ~ N(f(x), σ²(x)/W²)`` whose mean and variance both change with x."""
+
+    W = np.array([2.0])
+    pose_dim = 1
+
+    def predict(self, x):
+        x = np.asarray(x, dtype=float)[..., 0]
+        return np.sin(2 * x)[..., None], 0.05 + x ** 2
+
+
+class _CurvedPosterior:
+    """The φ = [δ, x] density of ``N(x; 0, 1) · N(y; f(x), σ²(x)/W²) · N(y; 0.5, 0.3²)`` (an "image"
+    term on y), with the change-of-variables term, and its moments of θ = (y, x) by quadrature."""
+
+    dim = 2
+    params = ParameterLayout([("y", 1), ("x", 1)])
+    prior = _CurvedPrior()
+
+    def to_theta(self, phi):
+        f, v = self.prior.predict(phi[..., 1:])
+        return np.stack([f[..., 0] + np.sqrt(v) / 2.0 * phi[..., 0], phi[..., 1]], axis=-1)
+
+    def logp_batch(self, phis):
+        phis = np.atleast_2d(phis)
+        y = self.to_theta(phis)[:, 0]
+        return -0.5 * (phis[:, 0] ** 2 + phis[:, 1] ** 2) - 0.5 * ((y - 0.5) / 0.3) ** 2
+
+    def logp(self, phi):
+        return float(self.logp_batch(phi)[0])
+
+    def moments(self):
+        y, x = np.meshgrid(np.linspace(-3, 3, 1201), np.linspace(-5, 5, 2001), indexing="ij")
+        f, v = self.prior.predict(x[..., None])
+        log = -0.5 * x ** 2 - 0.5 * 4 * (y - f[..., 0]) ** 2 / v - 0.5 * np.log(v) - 0.5 * ((y - 0.5) / 0.3) ** 2
+        w = np.exp(log - log.max()).ravel()
+        pts = np.stack([y.ravel(), x.ravel()], axis=1)
+        mean = w @ pts / w.sum()
+        return mean, ((pts - mean).T * w) @ (pts - mean) / w.sum()
+
+
+def test_latent_prior_moves_ratio_and_invariance():
+    """Where x is N(0, I) and independent of the rest, redrawing it from N(0, I) with δ kept is always
+    accepted (the proposal factor cancels the prior exactly). On a curved 1-D pose model both variants
+    (δ kept, y kept - the latter with the Jacobian of σ(x)), each with a random walk, in whitened
+    coordinates as the sampler uses them, recover the quadrature moments of θ = (y, x)."""
+    from sgprob.logdensity import Reparametrized
+
+    independent = GaussianLogDensity(np.zeros(4), np.diag([0.3, 2.0, 1.0, 1.0]))
+    identity = Reparametrized.affine(independent, np.zeros(4), np.ones(4))
+    layout = ParameterLayout([("y", 2), ("x", 2)])
+    state = mcmc.init(identity, np.zeros(4), scale=1.0, n_walkers=8, rng=0)
+    _, chain, _ = mcmc.step(state, identity, 50, moves=[pm.LatentPriorMove(identity, layout)])
+    assert np.all(np.diff(chain[:, :, 2:], axis=0) != 0) and np.all(np.diff(chain[:, :, :2], axis=0) == 0)
+
+    target = _CurvedPosterior()
+    mean, cov = target.moments()
+    white = Reparametrized.affine(target, np.array([0.1, 0.2]), np.array([[0.9, 0.1], [0.0, 1.2]]))
+    for keep_pose in (False, True):
+        move = pm.LatentPriorMove(white, target.params, target.prior if keep_pose else None)
+        state = mcmc.init(white, np.zeros(2), scale=0.5, n_walkers=8, rng=3)
+        res = mcmc.run(state, white, min_steps=2000, max_steps=40000,
+                       moves=[(move, 0.5), (emcee.moves.GaussianMove(0.5), 0.5)])
+        assert res.converged
+        draws = target.to_theta(white.to_theta(res.samples))
+        se = np.sqrt(np.diag(cov) / res.ess.min())
+        assert np.all(np.abs(draws.mean(0) - mean) < 5 * se), (keep_pose, draws.mean(0), mean)
+        np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.1 * np.abs(cov).max())
+    with pytest.raises(InputError):
+        pm.McmcConfig(independence_weight=0.8, latent_weight=0.3)
+
+
+def test_training_latent_prior_gradient_and_exact_sampler():
+    params = ParameterLayout([("G", 6), ("y", 3), ("x", 2)])
+    centers = np.array([[0.5, -1.0], [1.5, 0.3], [-0.8, 0.8]])
+    kde = pm.TrainingLatentPrior(params, centers, 0.4)
+    assert check_gradient(kde, np.random.default_rng(0).standard_normal(11)) < 1e-6
+    # Draws of N(0, I) · kernel density against its moments by quadrature on a grid.
+    draws = kde.sample(40000, np.random.default_rng(1))
+    g = np.linspace(-4, 4, 401)
+    grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    thetas = np.zeros((len(grid), 11))
+    thetas[:, 9:] = grid
+    w = np.exp(kde.logp_batch(thetas) - 0.5 * np.sum(grid ** 2, 1))
+    mean = w @ grid / w.sum()
+    cov = ((grid - mean).T * w) @ (grid - mean) / w.sum()
+    np.testing.assert_allclose(draws.mean(0), mean, atol=4 * np.sqrt(cov.diagonal().max() / len(draws)))
+    np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.02)
+    with pytest.raises(InputError):
+        pm.TrainingLatentPrior(params, np.zeros((3, 3)), 0.4)
+    with pytest.raises(InputError):
+        pm.TrainingLatentPrior(params, centers, 0.0)
 
 
 def test_gaussian_block_prior_gradient():
@@ -158,12 +254,15 @@ def pca_bundle(motion):
     return train_prior(motion, 0, None, 20, kind="pca", latent_dim=2, rng=0)
 
 
-def test_simulation_based_calibration(pca_bundle):
+@pytest.mark.parametrize("case", ["pca", "sgplvm-training"])
+def test_simulation_based_calibration(case, pca_bundle, bundle):
     """Coverage of nominal 90 % intervals and uniform ranks, on the exact generative model.
 
-    On the PPCA prior, whose latent posterior is unimodal, so the test is about the sampler, the
-    likelihood, the prior and the change of variables, not about mode hopping (the SGPLVM version,
-    which does show a miscalibrated latent, is in the benchmark and docs/uncertainty.md).
+    On the PPCA prior, whose latent posterior is unimodal, the test is about the sampler, the
+    likelihood, the prior and the change of variables. On the SGPLVM with the latent density restricted
+    to the training latents (``latent="training"``, the regime of tracking), it is also about the
+    latent moves between modes. (The SGPLVM with eq. 5's N(0, I) latent, whose draws are mostly wild
+    poses far from the training data, is miscalibrated: benchmark and docs/uncertainty.md.)
 
     N draws: the number of covered draws of one quantity is Binomial(N, 0.9) when the sampler is
     right; the band is its central 99.8 % interval (Bonferroni over the quantities checked gives a
@@ -174,7 +273,8 @@ def test_simulation_based_calibration(pca_bundle):
     n = 30
     # max_steps = 600 (instead of 5000) keeps the test short; 32 walkers (instead of 16) keep the ESS of
     # such a truncated run above 200 (the default run lasts 50 τ steps: ESS ≈ 16 · 50 ≈ 800).
-    cal = pm.calibrate(pca_bundle, KEYPOINTS, n, rng=11, n_jobs=2, joints=["Head_end", "LeftHand"],
+    cal = pm.calibrate(pca_bundle if case == "pca" else bundle, KEYPOINTS, n, rng=11, n_jobs=2,
+                       joints=["Head_end", "LeftHand"], latent="isotropic" if case == "pca" else "training",
                        config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600, n_walkers=32))
     lo, hi = binom.ppf(0.001, n, 0.9) / n, binom.ppf(0.999, n, 0.9) / n
     cov = cal.coverage()
@@ -201,12 +301,13 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     for key in ("ess", "acceptance", "autocorr_time"):
         assert ex[key].shape == (T,) and np.all(np.isfinite(ex[key]))
     assert np.all(ex["ess"] >= 200)
-    # A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged. Frame 0 (no
-    # dynamics) is far from Gaussian (τ ~ 200 steps) and some later frames too (τ ~ 100 measured on this
-    # sequence): the run length is the τ rule's, and the result says when that rule was not met.
-    conv = ex["converged"]
-    assert conv.any() and np.all(ex["n_steps"][conv] >= 50 * ex["autocorr_time"][conv])
-    assert np.all(ex["n_steps"][~conv] == pm.McmcConfig().max_steps)
+    # A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged (as is a run
+    # whose final τ estimate says it stopped short). Frame 0 (no dynamics) is far from Gaussian (τ ~ 200
+    # steps) and some later frames too (τ ~ 100 measured on this sequence): the run length is the τ
+    # rule's, and the result says when that rule was not met.
+    conv, steps, tau = ex["converged"], ex["n_steps"], ex["autocorr_time"]
+    assert conv.any() and np.all(steps[conv] >= 50 * tau[conv])
+    assert np.all((steps[~conv] == pm.McmcConfig().max_steps) | (steps[~conv] <= 50 * tau[~conv]))
     path = result.save(tmp_path / "r.npz")
     again = load_result(path)
     np.testing.assert_array_equal(again.extras["samples3d"], ex["samples3d"])
@@ -220,10 +321,28 @@ def test_n_jobs_does_not_change_the_result(bundle, observed):
     obs, _ = observed
     short = type(obs)(obs.fps, obs.image_size, obs.camera, obs.keypoints, obs.uv[1:3], obs.confidence[1:3],
                       obs.init)
-    one = pm.track(bundle, short, rng=7, n_jobs=1, config=FAST)
-    two = pm.track(bundle, short, rng=7, n_jobs=2, config=FAST)
+    by_map = replace(FAST, history="map")           # the history whose frames are independent, hence parallel
+    one = pm.track(bundle, short, rng=7, n_jobs=1, config=by_map)
+    two = pm.track(bundle, short, rng=7, n_jobs=2, config=by_map)
     np.testing.assert_array_equal(one.joints3d, two.joints3d)
     np.testing.assert_array_equal(one.extras["samples3d"], two.extras["samples3d"])
+
+
+def test_gaussian_history_track(bundle, observed):
+    """Frame 0 (no dynamics) is the same in both modes; later frames, conditioned on a Gaussian history
+    instead of the MAP estimates, carry the history's uncertainty: wider intervals."""
+    obs, truth = observed
+    by_map = pm.track(bundle, obs, rng=3, config=replace(FAST, history="map"))
+    gaussian = pm.track(bundle, obs, rng=3, config=FAST)
+    np.testing.assert_array_equal(gaussian.joints3d[0], by_map.joints3d[0])
+    assert np.all(np.isfinite(gaussian.joints3d_q05)) and np.all(gaussian.joints3d_q05 <= gaussian.joints3d_q95)
+    width = {name: float(np.mean(r.joints3d_q95[1:] - r.joints3d_q05[1:])) for name, r in
+             (("map", by_map), ("gaussian", gaussian))}
+    assert width["gaussian"] > width["map"], width
+    err = np.linalg.norm(gaussian.joints3d - truth.joints3d, axis=-1).mean() * 1000
+    assert err < 150
+    with pytest.raises(InputError):
+        pm.McmcConfig(history="smoothed")
 
 
 def test_arviz_export(frame):
@@ -240,3 +359,20 @@ def test_no_prior_track_runs(bundle, observed):
     assert result.prior == "none" and result.latent is None and np.all(np.isfinite(result.joints3d))
     assert "samples_latent" not in result.extras
 
+
+
+def test_cli_history_option(tmp_path, capsys):
+    from sgprob.cli import main
+    from sgprob.results import load_result
+
+    bvh = resource_path("synthetic_golf.bvh")
+    model, obs, out = (tmp_path / n for n in ("m.npz", "o.json", "r.npz"))
+    assert main(["train", "--bvh", str(bvh), "--poses", "20", "--out", str(model)]) == 0
+    assert main(["simulate", "--bvh", str(bvh), "--frames", "82:94", "--keypoints", ",".join(KEYPOINTS),
+                 "--out", str(obs)]) == 0
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "mcmc",
+                 "--history", "gaussian", "--quiet", "--out", str(out)]) == 0
+    assert load_result(out).n_frames == 3
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "gaussian",
+                 "--out", str(out)]) == 2
+    assert "--backend mcmc only" in capsys.readouterr().err

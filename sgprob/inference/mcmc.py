@@ -142,7 +142,8 @@ class SamplingResult:
     tau : (n,) integrated autocorrelation time in steps, estimated after burn-in.
     ess : (n,) effective sample size, ``n_walkers · (n_steps − burn_in) / tau``.
     n_steps, burn_in, thin : steps run, discarded, and the thinning interval.
-    converged : whether the τ rule was met before ``max_steps``.
+    converged : whether the τ rule was met before ``max_steps`` (and the length rule holds for the
+        reported ``tau`` as well).
     state : the final ensemble, to continue sampling.
     """
 
@@ -358,6 +359,9 @@ def run(
     burn = min(burn, n_steps // 2)
     tau = integrated_time(sampler.get_chain(discard=burn))
     ess = state.n_walkers * (n_steps - burn) / tau
+    # The rule was checked on the estimate of the check (whole chain, thinned); the τ reported is the
+    # post-burn-in one, which can be a few per cent larger. The flag holds for the reported τ too.
+    converged = converged and bool(np.all(tau_factor * tau < n_steps))
     chain = np.swapaxes(sampler.get_chain(discard=burn, thin=thin), 0, 1)
     chain_lp = sampler.get_log_prob(discard=burn, thin=thin).T
     last = sampler.get_last_sample()
@@ -416,14 +420,9 @@ def to_inference_data(result: SamplingResult, names: Sequence[str] | ParameterLa
     )
 
 
-def map_frames(func: Callable, items: Iterable, n_jobs: int | None = None, seed=None) -> list:
-    """``[func(item, rng_i) for item in items]`` over processes, with a deterministic Generator per item.
-
-    ``rng_i`` comes from ``numpy.random.SeedSequence(seed).spawn(len(items))[i]``, so the results do not
-    depend on ``n_jobs`` or on scheduling. ``func`` and the items must be picklable (a module-level
-    function). ``n_jobs=None`` uses all cores; ``n_jobs=1`` runs in this process.
-    """
-    items = list(items)
+def spawn_generators(seed, n: int) -> list:
+    """``n`` independent Generators from ``numpy.random.SeedSequence(seed).spawn(n)`` (``seed``: int,
+    SeedSequence, Generator - which draws the root seed - or None)."""
     if seed is None or isinstance(seed, (int, np.integer)):
         seq = np.random.SeedSequence(seed)
     elif isinstance(seed, np.random.SeedSequence):
@@ -432,7 +431,18 @@ def map_frames(func: Callable, items: Iterable, n_jobs: int | None = None, seed=
         seq = np.random.SeedSequence(int(seed.integers(0, 2**63)))
     else:
         raise InputError(f"seed must be an int, SeedSequence, Generator or None, got {type(seed).__name__}")
-    rngs = [np.random.default_rng(s) for s in seq.spawn(len(items))]
+    return [np.random.default_rng(s) for s in seq.spawn(int(n))]
+
+
+def map_frames(func: Callable, items: Iterable, n_jobs: int | None = None, seed=None) -> list:
+    """``[func(item, rng_i) for item in items]`` over processes, with a deterministic Generator per item.
+
+    ``rng_i`` comes from ``numpy.random.SeedSequence(seed).spawn(len(items))[i]``, so the results do not
+    depend on ``n_jobs`` or on scheduling. ``func`` and the items must be picklable (a module-level
+    function). ``n_jobs=None`` uses all cores; ``n_jobs=1`` runs in this process.
+    """
+    items = list(items)
+    rngs = spawn_generators(seed, len(items))
     n_jobs = (os.cpu_count() or 1) if n_jobs is None else int(n_jobs)
     if n_jobs < 1:
         raise InputError(f"n_jobs must be >= 1, got {n_jobs}")

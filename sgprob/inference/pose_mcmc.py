@@ -9,9 +9,10 @@ dynamics), conditioned - as in eq. 9 - on the previous frames' *MAP* estimates �
     for every frame t (independent given the θ̂; spread over processes by mcmc.map_frames):
         φ-density: θ = [G, y, x] -> φ = [G, δ, x], y = f(x) + σ(x)/W ⊙ δ, with log|det dθ/dφ|
         mode in φ (L-BFGS from θ̂_t), Laplace approximation there: φ = φ̂ + L u, u ≈ N(0, I)
-        pilot: a large emcee ensemble in u (DEMove + an independence move from a Student-t on u), whose
-            second half refits the whitening; then a few of its walkers run on (independence move with
-            block-evaluated proposals + a Gaussian random walk; vectorize=True)
+        pilot: a large emcee ensemble in u (DEMove + an independence move from a Student-t on u + latent
+            moves that redraw x from its prior), whose second half refits the whitening; then a few of its
+            walkers run on (independence move with block-evaluated proposals + latent moves + a Gaussian
+            random walk; vectorize=True)
         run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
         outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
 
@@ -42,18 +43,26 @@ import numpy as np
 from scipy.optimize import minimize
 
 from sgprob.blas import single_blas_thread
-from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
+from sgprob.densities import (
+    FramePosterior,
+    GaussianPrediction,
+    PosePrior,
+    ReprojectionLikelihood,
+)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
+from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
 
 __all__ = [
     "CalibrationResult",
     "FrameSamples",
     "GaussianBlockPrior",
+    "LatentPriorMove",
     "McmcConfig",
     "StudentIndependenceMove",
+    "TrainingLatentPrior",
     "calibrate",
     "calibration_quantities",
     "delta_density",
@@ -68,13 +77,20 @@ class McmcConfig:
     """Tuning of the MCMC tracker (defaults measured in ``docs/uncertainty.md``).
 
     map_config: configuration of the MAP pass and of the frame posterior's likelihood and dynamics.
+    history: what frame t's dynamics are conditioned on. ``"gaussian"`` (default): a Gaussian over the
+        states of frames t−1 and t−2, propagated from their posterior draws (:mod:`sgprob.inference.history`;
+        frames sampled in sequence); ``"map"``: their MAP estimates, as printed in eq. 9 (frames independent
+        given them, spread over processes by ``n_jobs``), whose intervals under-cover on whole sequences
+        because a track error is taken as certain (``docs/uncertainty.md``).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
     pilot_walkers: ensemble size of the pilot (default ``2·dim + 2``, enough for DEMove and for the
         covariance estimate of the refitted proposal).
     n_walkers: walkers kept for the sampling run (the first of the pilot's; None: all). With fewer
         than ``2·dim`` the local move is a Gaussian random walk instead of DEMove (:func:`_moves`).
     init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
-    independence_weight: probability of the Student-t independence move at a step (else the local move).
+    independence_weight: probability of the Student-t independence move at a step.
+    latent_weight: probability of a :class:`LatentPriorMove` (with a prior only; its two variants,
+        δ kept and y kept, share it); the local move takes the remaining probability.
     proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
@@ -90,11 +106,13 @@ class McmcConfig:
     """
 
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
+    history: str = "gaussian"
     variance_weight: float = 1.0
     pilot_walkers: int | None = None
     n_walkers: int | None = 16
     init_scale: float = 0.1
-    independence_weight: float = 0.9
+    independence_weight: float = 0.8
+    latent_weight: float = 0.1
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
     block_steps: int = 64
@@ -113,6 +131,11 @@ class McmcConfig:
     def __post_init__(self):
         if self.n_walkers is not None and int(self.n_walkers) < 2:
             raise InputError(f"n_walkers must be >= 2, got {self.n_walkers}")
+        if self.history not in ("map", "gaussian"):
+            raise InputError(f"history must be 'map' or 'gaussian', got {self.history!r}")
+        if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
+            raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
+                             f"{self.independence_weight} and {self.latent_weight}")
         if (self.n_walkers is not None and self.pilot_walkers is not None
                 and int(self.n_walkers) > int(self.pilot_walkers)):
             raise InputError(f"n_walkers ({self.n_walkers}) cannot exceed pilot_walkers ({self.pilot_walkers})")
@@ -154,6 +177,61 @@ class GaussianBlockPrior:
         grad = np.zeros(self.dim)
         grad[self._sl] = -z / self.sd
         return -0.5 * float(z @ z), grad
+
+
+class TrainingLatentPrior:
+    """``log Σ_i N(x; x_i, h² I)`` over θ's latent block: a kernel density on the training latents.
+
+    A component added to a posterior that already has the pose prior's ``|x|²/2``, so the latent
+    density of the model becomes ``p(x) ∝ N(x; 0, I) · Σ_i N(x; x_i, h² I)``: the model of eq. 5
+    restricted to where the training poses are (eq. 5 alone gives x the prior ``N(0, I)``, whose mass
+    is mostly between the training latents, where σ(x) is ten times larger and the poses wild).
+    For the simulation-based calibration in the regime tracking works in (:func:`calibrate`).
+    ``centers (N, q)``: the training latents; ``bandwidth``: h (e.g. ``prior.latent_bandwidth()``).
+    """
+
+    def __init__(self, params: ParameterLayout, centers, bandwidth: float):
+        self.params = params
+        self.dim = params.size
+        self._sl = params.slices["x"]
+        self.centers = np.atleast_2d(np.asarray(centers, dtype=float))
+        if self.centers.shape[1] != self._sl.stop - self._sl.start or not np.all(np.isfinite(self.centers)):
+            raise InputError(f"centers must be finite, shape (N, {self._sl.stop - self._sl.start}), "
+                             f"got {self.centers.shape}")
+        if not (np.isfinite(bandwidth) and bandwidth > 0):
+            raise InputError(f"bandwidth must be positive, got {bandwidth}")
+        self.bandwidth = float(bandwidth)
+
+    def _log_kernels(self, x):
+        d = x[:, None, :] - self.centers[None]
+        return -0.5 * np.sum(d * d, axis=-1) / self.bandwidth ** 2, d
+
+    def logp_batch(self, thetas) -> np.ndarray:
+        from scipy.special import logsumexp
+
+        return logsumexp(self._log_kernels(as_thetas(thetas, self.dim)[:, self._sl])[0], axis=1)
+
+    def logp(self, theta) -> float:
+        return float(self.logp_batch(as_theta(theta, self.dim)[None])[0])
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        from scipy.special import logsumexp
+
+        theta = as_theta(theta, self.dim)
+        log_k, d = self._log_kernels(theta[None, self._sl])
+        value = float(logsumexp(log_k[0]))
+        grad = np.zeros(self.dim)
+        grad[self._sl] = -np.exp(log_k[0] - value) @ d[0] / self.bandwidth ** 2
+        return value, grad
+
+    def sample(self, n: int, rng) -> np.ndarray:
+        """``(n, q)`` exact draws of ``N(x; 0, I) · Σ_i N(x; x_i, h² I)`` (normalised): each product
+        term is ``N(x_i; 0, (1 + h²) I) · N(x; x_i / (1 + h²), h² / (1 + h²) I)``."""
+        s = 1.0 + self.bandwidth ** 2
+        log_w = -0.5 * np.sum(self.centers ** 2, axis=1) / s
+        w = np.exp(log_w - log_w.max())
+        idx = rng.choice(len(self.centers), size=int(n), p=w / w.sum())
+        return self.centers[idx] / s + self.bandwidth / np.sqrt(s) * rng.standard_normal((int(n), self.centers.shape[1]))
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
@@ -274,6 +352,52 @@ class StudentIndependenceMove(emcee.moves.Move):
         return self.update(state, emcee.State(u.copy(), log_prob=log_prob.copy()), accepted), accepted
 
 
+class LatentPriorMove(emcee.moves.MHMove):
+    """Metropolis-Hastings move that redraws the latent x from its prior ``N(0, I)``, the rest kept.
+
+    Two variants, for the two ends of the funnel between x and the pose (``σ(x)`` sets how far y may
+    stray from f(x)):
+
+    - ``prior=None``: G and δ are kept (φ = [G, δ, x]); as x is ``N(0, I)`` a priori in φ, the ratio
+      is the image and dynamics terms only, ``p(I | x', ·) / p(I | x, ·)`` - the move that jumps
+      between latent modes whose poses f(x) both fit the image;
+    - ``prior`` given: G and y are kept (x' changes δ to ``W(y − f(x'))/σ(x')``); the image term is
+      unchanged and the ratio is the pose prior's, ``N(y; f(x'), σ²(x')/W²) / N(y; f(x), σ²(x)/W²)``
+      - the move that lets x wander where σ(x) is large and the pose is pinned by the image rather
+      than by the prior. It is a move on θ, so the ratio of the φ-density carries the Jacobian
+      ``|dθ/dφ| = ∏ σ(x)/W_i`` of both points.
+
+    The posterior over x is often multi-modal (parts of the swing project alike onto 7 keypoints) and,
+    away from the training latents, broad and curved; moves built on one Gaussian fit (the independence
+    move, a random walk in its whitening) rarely go there. With ``variance_weight ≠ 1`` both ratios stay
+    exact (the density is evaluated, not assumed).
+
+    ``coordinates``: the whitening (u -> φ, a :class:`~sgprob.logdensity.Reparametrized`) the walkers
+    live in; ``params``: the layout of φ (blocks "y" = δ and "x").
+    """
+
+    def __init__(self, coordinates: Reparametrized, params: ParameterLayout, prior=None):
+        self.coordinates = coordinates
+        self._x, self._y = params.slices["x"], params.slices["y"]
+        self.prior = prior
+        super().__init__(self._propose)
+
+    def _propose(self, coords, random):
+        phi = self.coordinates.to_theta(coords)
+        old = phi[:, self._x].copy()
+        new = random.standard_normal(old.shape)
+        phi[:, self._x] = new
+        # log q(x) − log q(x') for the independent N(0, I) proposal.
+        factors = 0.5 * (np.sum(new * new, axis=1) - np.sum(old * old, axis=1))
+        if self.prior is not None:
+            f_old, v_old = self.prior.predict(old)
+            f_new, v_new = self.prior.predict(new)
+            y = f_old + (np.sqrt(v_old)[:, None] / self.prior.W) * phi[:, self._y]
+            phi[:, self._y] = self.prior.W * (y - f_new) / np.sqrt(v_new)[:, None]
+            factors += 0.5 * self.prior.pose_dim * (np.log(v_old) - np.log(v_new))
+        return self.coordinates.to_u(phi), factors
+
+
 # ---------------------------------------------------------------------------------------- one frame
 @dataclass
 class FrameSamples:
@@ -299,8 +423,9 @@ class FrameSamples:
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
 
 
-def _moves(config: McmcConfig, n_walkers: int, dim: int) -> list:
-    """emcee moves: the independence move at weight ``independence_weight``, and a local move.
+def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = ()) -> list:
+    """emcee moves: the independence move at weight ``independence_weight``, the ``latent`` moves
+    (:class:`LatentPriorMove`, with a prior) sharing ``latent_weight``, and a local move with the rest.
 
     The local move is DEMove when the ensemble has >= 2·dim walkers (a smaller one spans only a
     subspace, which is why emcee refuses it), otherwise a Gaussian random walk with the optimal
@@ -308,12 +433,15 @@ def _moves(config: McmcConfig, n_walkers: int, dim: int) -> list:
     the target is much denser than the fixed proposal (an independence sampler alone sticks there).
     Fresh instances: the independence move's buffered proposals belong to one density.
     """
-    independence = StudentIndependenceMove(config.proposal_df, config.proposal_scale, config.block_steps)
-    w = config.independence_weight
-    if w >= 1.0:
-        return [(independence, 1.0)]
-    local = emcee.moves.DEMove() if n_walkers >= 2 * dim else emcee.moves.GaussianMove(2.38 ** 2 / dim)
-    return [(local, 1.0 - w), (independence, w)]
+    moves = [(StudentIndependenceMove(config.proposal_df, config.proposal_scale, config.block_steps),
+              config.independence_weight)]
+    if latent and config.latent_weight > 0:
+        moves += [(move, config.latent_weight / len(latent)) for move in latent]
+    rest = 1.0 - sum(w for _, w in moves)
+    if rest > 0:
+        local = emcee.moves.DEMove() if n_walkers >= 2 * dim else emcee.moves.GaussianMove(2.38 ** 2 / dim)
+        moves.insert(0, (local, rest))
+    return moves
 
 
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
@@ -343,14 +471,20 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
             phi0 = res.x
     _, scale = laplace(base, phi0, config.hessian_step)
     white = Reparametrized.affine(base, phi0, scale)
+
+    def latent_move(coordinates):
+        if prior is None:
+            return ()
+        return LatentPriorMove(coordinates, params), LatentPriorMove(coordinates, params, prior)
+
     state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.pilot_walkers,
                       rng=rng)
     if config.pilot_steps > 0:
         # Burn-in that also adapts: the second half of a pilot run gives the posterior's mean and
         # covariance, a better Gaussian fit than the Laplace approximation where the posterior is skewed
         # (a latent far from the training data). The proposal is fixed after it, and the pilot discarded.
-        state, chain, _ = mcmc.step(state, white, config.pilot_steps, moves=_moves(config, state.n_walkers,
-                                                                                    white.dim))
+        state, chain, _ = mcmc.step(state, white, config.pilot_steps,
+                                    moves=_moves(config, state.n_walkers, white.dim, latent_move(white)))
         pts = chain[chain.shape[0] // 2:].reshape(-1, white.dim)
         phis = white.to_theta(pts)
         lam, vec = np.linalg.eigh(np.cov(phis.T))
@@ -367,7 +501,7 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     state = replace(state, log_prob=white.logp_batch(state.coords))
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=_moves(config, state.n_walkers, white.dim))
+                      moves=_moves(config, state.n_walkers, white.dim, latent_move(white)))
 
     def to_theta(u):
         phi = white.to_theta(u)
@@ -392,11 +526,13 @@ class _FrameJob:
     theta_map: np.ndarray
     config: McmcConfig
     extra: tuple = ()
+    other_starts: tuple = ()          # further start points; the sampler starts from the best
 
 
 @dataclass
 class _FrameSummary:
     theta_mean: np.ndarray
+    state_cov: np.ndarray             # covariance of the draws of [G, y] (the dynamics' state)
     joints_mean: np.ndarray
     joints_q05: np.ndarray
     joints_q95: np.ndarray
@@ -417,7 +553,9 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
         model, cfg = job.model, job.config
         posterior = map_backend.frame_posterior(model, job.uv, job.confidence, job.history, cfg.variance_weight,
                                                 job.extra)
-        fs = sample_frame(posterior, job.theta_map, model.prior, model.params, cfg, rng)
+        starts = np.array((job.theta_map,) + tuple(job.other_starts))
+        start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
+        fs = sample_frame(posterior, start, model.prior, model.params, cfg, rng)
         S = len(fs.theta)
         summary_idx = rng.choice(S, size=min(S, cfg.n_summary), replace=False) if S > cfg.n_summary else np.arange(S)
         sl = model.params.slices
@@ -425,8 +563,10 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
         joints = model.skeleton.forward(model.layout.join(th[:, sl["G"]], th[:, sl["y"]]))
         keep = rng.choice(len(th), size=cfg.n_store, replace=len(th) < cfg.n_store)
         mean = fs.theta.mean(axis=0)
+        n_state = model.params.slices["y"].stop
         return _FrameSummary(
             theta_mean=mean,
+            state_cov=np.atleast_2d(np.cov(fs.theta[:, :n_state].T)),
             joints_mean=joints.mean(axis=0),
             joints_q05=np.quantile(joints, 0.05, axis=0),
             joints_q95=np.quantile(joints, 0.95, axis=0),
@@ -442,6 +582,35 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
         )
 
 
+def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, rng) -> list:
+    """Sample the frames in sequence, each conditioned on a Gaussian over the previous two frames'
+    states propagated from their draws (``McmcConfig.history = "gaussian"``, :mod:`sgprob.inference.history`).
+
+    Frame 0 has no dynamics, frame 1 the looser zero-velocity dynamics (``first_frame_sigma_scale``), as
+    in :func:`map_backend.frame_posterior`. Besides the MAP estimate, the prediction's mean (with the
+    MAP's latent) is a start point of each frame's sampler.
+    """
+    cfg = model.config
+    n = model.params.slices["y"].stop
+    kappa = np.r_[np.full(6, cfg.damping_G), np.full(n - 6, cfg.damping_y)]
+    noise = np.diag(np.r_[model.sigma_G, model.sigma_y] ** 2)
+    history, out = None, []
+    for job, r in zip(jobs, mcmc.spawn_generators(rng, len(jobs))):
+        if history is not None:
+            A = history.transition(kappa)
+            q = noise * (cfg.first_frame_sigma_scale ** 2 if history.frames == 1 else 1.0)
+            mean, cov = history.predict(A, q)
+            predicted = job.theta_map.copy()
+            predicted[:n] = mean
+            job = replace(job, history=(), extra=job.extra + (GaussianPrediction(mean, cov, model.params),),
+                          other_starts=(predicted,))
+        summary = _sample_job(job, r)
+        moments = summary.theta_mean[:n], summary.state_cov
+        history = GaussianHistory.start(*moments) if history is None else history.update(A, q, *moments)
+        out.append(summary)
+    return out
+
+
 def _no_prior_box(model: map_backend.MapModel, config: McmcConfig) -> GaussianBlockPrior:
     sd = np.maximum(config.no_prior_pose_sd * model.train_y.std(axis=0), 0.1)
     return GaussianBlockPrior(model.params, "y", model.train_y.mean(axis=0), sd)
@@ -451,9 +620,11 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
           config: McmcConfig | None = None):
     """Track every frame with the MCMC backend -> :class:`~sgprob.results.TrackingResult`.
 
-    First the MAP pass over all frames (its estimates are every frame's conditioning), then one emcee run
-    per frame, spread over ``n_jobs`` processes (:func:`mcmc.map_frames`; the result does not depend on
-    ``n_jobs``). ``joints3d`` is the posterior mean of each joint coordinate, ``joints3d_q05``/``q95`` its
+    First the MAP pass over all frames, then one emcee run per frame. With ``config.history = "map"``
+    the MAP estimates are every frame's conditioning (eq. 9) and the runs are spread over ``n_jobs``
+    processes (:func:`mcmc.map_frames`; the result does not depend on ``n_jobs``); with ``"gaussian"``
+    each frame is conditioned on a Gaussian propagated from the previous frames' draws, in sequence
+    (``n_jobs`` unused). ``joints3d`` is the posterior mean of each joint coordinate, ``joints3d_q05``/``q95`` its
     5 %/95 % quantiles; ``latent``, ``pose`` and ``root`` are posterior means of x, y and G. Extras:
     ``samples_latent (T, S, q)``, ``samples3d (T, S, J, 3)`` (S = ``config.n_store`` draws per frame;
     absent when 0), ``ess (T,)`` (min over dimensions), ``autocorr_time (T,)`` (max over dimensions),
@@ -483,7 +654,10 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
             if est.missing:
                 missing.append(t)
             jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, box if not history else ()))
-    out = mcmc.map_frames(_sample_job, jobs, n_jobs=n_jobs, seed=np.random.default_rng(rng))
+    if config.history == "gaussian":
+        out = _sample_with_gaussian_history(model, jobs, np.random.default_rng(rng))
+    else:
+        out = mcmc.map_frames(_sample_job, jobs, n_jobs=n_jobs, seed=np.random.default_rng(rng))
 
     sl = model.params.slices
     theta = np.array([o.theta_mean for o in out]).reshape(T, model.params.size)
@@ -528,7 +702,9 @@ class CalibrationResult:
 
     names: (m,) quantity names. ranks: (N, m) rank of the truth among L posterior draws (0..L).
     inside: (N, m) whether the truth lies in the draws' 5 %-95 % interval. L: draws per rank.
-    ess, runtime_s: (N,) the sampler's min ESS and wall time per draw.
+    ess, runtime_s, acceptance, converged: (N,) the sampler's min ESS, wall time, mean acceptance fraction
+    and convergence flag per draw. truth_variance: (N,) σ²(x) at the drawn latent (how far it lies from the
+    training latents).
     """
 
     names: list
@@ -537,6 +713,9 @@ class CalibrationResult:
     L: int
     ess: np.ndarray
     runtime_s: np.ndarray
+    acceptance: np.ndarray
+    converged: np.ndarray
+    truth_variance: np.ndarray
 
     def coverage(self) -> np.ndarray:
         """(m,) fraction of draws whose 90 % interval covers the truth."""
@@ -564,11 +743,13 @@ def calibration_quantities(skeleton, layout, params: ParameterLayout, thetas, jo
 
 def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None, root_sd=(0.05, 0.05),
               sigma_px: float = 3.0, joints=None, L: int = 99, config: McmcConfig | None = None,
-              n_jobs: int = 1) -> CalibrationResult:
+              n_jobs: int = 1, latent: str = "isotropic") -> CalibrationResult:
     """Simulation-based calibration of the single-frame posterior (no dynamics) on the pose model itself.
 
-    Each draw: ``x ~ N(0, I)`` (the latent density of eq. 5 that the posterior uses - not
-    ``prior.sample_latent``, a kernel estimate over the training latents), ``y ~ prior.sample_pose(x)``,
+    Each draw: ``x`` from the latent density the posterior uses - ``latent = "isotropic"``: ``N(0, I)``,
+    eq. 5's own (not ``prior.sample_latent``, a kernel estimate over the training latents);
+    ``"training"``: ``N(0, I)`` times that kernel estimate (:class:`TrainingLatentPrior`, which the
+    posterior then includes), the model where the training poses are - ``y ~ prior.sample_pose(x)``,
     ``G ~ N(root, diag(root_sd²))`` (``root_sd = (metres, radians)``), keypoints projected with
     ``camera`` plus N(0, sigma_px²) pixel noise. The posterior sampled is exactly the generating model:
     reprojection likelihood (sigma_px) + PosePrior (variance_weight 1) + the Gaussian root prior.
@@ -602,14 +783,19 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     params = ParameterLayout([("G", 6), ("y", D), ("x", q)])
     sd_G = np.r_[np.full(3, root_sd[0]), np.full(3, root_sd[1])]
     train_x = np.asarray(prior.infer_latent(train_y), dtype=float)
+    if latent not in ("isotropic", "training"):
+        raise InputError(f"latent must be 'isotropic' or 'training', got {latent!r}")
+    latent_prior = TrainingLatentPrior(params, prior.X, prior.latent_bandwidth()) if latent == "training" else None
     job = _CalibrationJob(prior, skeleton, layout, camera, kidx, params, root, sd_G, sigma_px, train_y, train_x,
-                          joints, int(L), config)
+                          joints, int(L), config, latent_prior)
     out = mcmc.map_frames(_calibration_draw, [job] * int(n_draws), n_jobs=n_jobs, seed=rng)
     names = calibration_quantities(skeleton, layout, params, params.pack(G=root, y=train_y[0], x=train_x[0]),
                                    joints)[0]
-    return CalibrationResult(names, np.array([o[0] for o in out]), np.array([o[1] for o in out]),
-                             min(int(L), out[0][4]) if out else int(L), np.array([o[2] for o in out]),
-                             np.array([o[3] for o in out]))
+    column = {key: np.array([o[key] for o in out]) for key in out[0]} if out else {}
+    return CalibrationResult(names, column.get("ranks"), column.get("inside"),
+                             min(int(L), int(column["n_ranked"].min())) if out else int(L), column.get("ess"),
+                             column.get("runtime_s"), column.get("acceptance"), column.get("converged"),
+                             column.get("truth_variance"))
 
 
 @dataclass
@@ -628,13 +814,14 @@ class _CalibrationJob:
     joints: list
     L: int
     config: McmcConfig
+    latent_prior: TrainingLatentPrior | None
 
 
 def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
-    """One draw of :func:`calibrate`: ``(ranks (m,), inside (m,), min ESS, runtime, walkers)``."""
+    """One draw of :func:`calibrate`: a dict of the :class:`CalibrationResult` columns (and ``n_ranked``)."""
     prior, params, skeleton, layout = job.prior, job.params, job.skeleton, job.layout
     with single_blas_thread():
-        x = rng.standard_normal(prior.latent_dim)
+        x = rng.standard_normal(prior.latent_dim) if job.latent_prior is None else job.latent_prior.sample(1, rng)[0]
         y = prior.sample_pose(x, rng)
         G = job.root + job.sd_G * rng.standard_normal(6)
         truth = params.pack(G=G, y=y, x=x)
@@ -644,7 +831,8 @@ def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
         lik = ReprojectionLikelihood(skeleton, layout, job.camera, job.kidx, uv, np.ones(len(job.kidx)),
                                      sigma=job.sigma_px, params=params)
         posterior = FramePosterior([lik, PosePrior(prior, params, 1.0),
-                                    GaussianBlockPrior(params, "G", job.root, job.sd_G)])
+                                    GaussianBlockPrior(params, "G", job.root, job.sd_G)]
+                                   + ([job.latent_prior] if job.latent_prior is not None else []))
         starts = params.pack(G=np.broadcast_to(job.root, (len(job.train_y), 6)), y=job.train_y, x=job.train_x)
         start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
         fs = sample_frame(posterior, start, prior, params, job.config, rng)
@@ -655,5 +843,6 @@ def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
         _, qt = calibration_quantities(skeleton, layout, params, truth[None], job.joints)
         _, qs = calibration_quantities(skeleton, layout, params, fs.theta, job.joints)
         lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
-        return (np.sum(qs[pick] < qt, axis=0), (qt[0] >= lo) & (qt[0] <= hi), float(np.min(fs.ess)),
-                fs.runtime_s, len(pick))
+        return {"ranks": np.sum(qs[pick] < qt, axis=0), "inside": (qt[0] >= lo) & (qt[0] <= hi),
+                "ess": float(np.min(fs.ess)), "runtime_s": fs.runtime_s, "acceptance": fs.acceptance,
+                "converged": fs.converged, "truth_variance": float(prior.predict(x)[1]), "n_ranked": len(pick)}
