@@ -7,12 +7,18 @@ cores). Every such loop runs inside :func:`single_blas_thread`.
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from functools import lru_cache
 
 import scipy.linalg  # noqa: F401  (loads scipy's BLAS before the controller lists the libraries)
 from threadpoolctl import ThreadpoolController
 
 __all__ = ["single_blas_thread"]
+
+# Nesting depth per thread: an inner block (infer_latent inside the tracker's loop, once per frame)
+# is already limited, and setting and restoring the limit again costs ~0.1 ms.
+_nesting = threading.local()
 
 
 @lru_cache(maxsize=1)
@@ -21,6 +27,20 @@ def _controller() -> ThreadpoolController:
     return ThreadpoolController()
 
 
+@contextmanager
 def single_blas_thread():
-    """Context manager limiting every loaded BLAS to one thread (restored on exit)."""
-    return _controller().limit(limits=1, user_api="blas")
+    """Context manager limiting every loaded BLAS to one thread (restored on exit of the outermost one)."""
+    depth = getattr(_nesting, "depth", 0)
+    if depth:
+        _nesting.depth = depth + 1
+        try:
+            yield
+        finally:
+            _nesting.depth = depth
+        return
+    with _controller().limit(limits=1, user_api="blas"):
+        _nesting.depth = 1
+        try:
+            yield
+        finally:
+            _nesting.depth = 0

@@ -104,6 +104,10 @@ class Camera:
         R, _ = cv2.Rodrigues(rvec)
         R.setflags(write=False)
         object.__setattr__(self, "_R", R)
+        coefficients = np.zeros(8)
+        coefficients[: dist.shape[0]] = dist
+        object.__setattr__(self, "_dist8", tuple(float(v) for v in coefficients))
+        object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])))
 
     @property
     def R(self) -> np.ndarray:
@@ -162,12 +166,27 @@ class Camera:
         Xc = pts @ self._R.T + self.tvec
         z = Xc[..., 2]
         # OpenCV divides by 1 instead of 0, so the same convention keeps project() and this in agreement.
-        inv_z = np.divide(1.0, z, out=np.ones_like(z), where=z != 0)
+        nonzero = z != 0
+        inv_z = 1.0 / np.where(nonzero, z, 1.0)
         x = Xc[..., 0] * inv_z
         y = Xc[..., 1] * inv_z
-        d = np.zeros(8)
-        d[: self.dist.shape[0]] = self.dist
-        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        fx, fy, cx, cy = self._intrinsics
+        # d(x, y) / d Xc; with the z == 0 convention the derivative is that of (Xc0, Xc1) / 1.
+        B = np.zeros(pts.shape[:-1] + (2, 3))
+        B[..., 0, 0] = inv_z
+        B[..., 1, 1] = inv_z
+        B[..., 0, 2] = np.where(nonzero, -x * inv_z, 0.0)
+        B[..., 1, 2] = np.where(nonzero, -y * inv_z, 0.0)
+        uv = np.empty(pts.shape[:-1] + (2,))
+        k1, k2, p1, p2, k3, k4, k5, k6 = self._dist8
+        if not any(self._dist8):
+            # No distortion (the usual case, and the tracker's hot path): the general expressions below
+            # reduce to these exactly (rad = 1, drad = 0, and d(uv)/d(xd, yd) = diag(fx, fy)).
+            uv[..., 0] = fx * x + cx
+            uv[..., 1] = fy * y + cy
+            B[..., 0, :] *= fx
+            B[..., 1, :] *= fy
+            return uv, B @ self._R
         r2 = x * x + y * y
         num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
@@ -175,23 +194,15 @@ class Camera:
         drad = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
         xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        uv = np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
-
+        uv[..., 0] = fx * xd + cx
+        uv[..., 1] = fy * yd + cy
         # d(xd, yd) / d(x, y), scaled by the focal lengths.
         A = np.empty(pts.shape[:-1] + (2, 2))
         A[..., 0, 0] = fx * (rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x)
         A[..., 0, 1] = fx * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
         A[..., 1, 0] = fy * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
         A[..., 1, 1] = fy * (rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x)
-        # d(x, y) / d Xc; with the z == 0 convention the derivative is that of (Xc0, Xc1) / 1.
-        B = np.zeros(pts.shape[:-1] + (2, 3))
-        B[..., 0, 0] = inv_z
-        B[..., 1, 1] = inv_z
-        B[..., 0, 2] = np.where(z != 0, -x * inv_z, 0.0)
-        B[..., 1, 2] = np.where(z != 0, -y * inv_z, 0.0)
-        J = A @ B @ self._R
-        return uv, J
+        return uv, A @ B @ self._R
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -249,30 +249,46 @@ class _KeypointKinematics:
         j = self.rot_joint
         self._rot_parent = self.parent[j]             # −1, the root's, indexes the identity at n_j
         self._rot_pivot = np.where(self.own[j] & (self.parent[j] >= 0), self.parent[j], j)
+        # The (keypoint, rotation channel) pairs where the channel moves the keypoint: the only nonzero
+        # rotation entries of the Jacobian (a keypoint has a few ancestors, so most pairs are not).
+        self._pair_key, self._pair_rot = np.nonzero(self.rot_mask)
+        self._pair_col = self.rot_cols[self._pair_rot]
+        self._pair_pivot = self._rot_pivot[self._pair_rot]
         j = self.trans_joint
         # A translation moves along a world axis (root), its own frame's or its parent's axis.
         self._trans_frame = np.where(self.parent[j] < 0, -1, np.where(self.own[j], j, self.parent[j]))
+        # Constants of the hot path, hoisted out of it (single-point calls are dominated by per-op costs).
+        self._eye = np.eye(3)
+        self._pre_t = np.swapaxes(self.pre, -1, -2)
+        # The first slot's axis comes from the constant pre-rotation; later ones from a flat gather of
+        # column slot_axis of each joint's partial product (B, n_j * 9).
+        self._axes0 = self._pre_t[self._joint_range, self.slot_axis[:, 0]]
+        self._axis_gather = (9 * self._joint_range[:, None] + 3 * np.arange(3)[None, :])[None] \
+            + self.slot_axis.T[:, :, None]                                            # (S, n_j, 3)
 
     def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
         B, n_j = ch.shape[0], len(self.parent)
-        padded = np.concatenate([ch, np.zeros((B, 1))], axis=1)
+        padded = np.zeros((B, self.n_channels + 1))
+        padded[:, :-1] = ch
         angle = padded[:, self.slot_channel]                                           # (B, n_j, S)
         s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-        elem = np.eye(3) + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
+        elem = self._eye + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
         # Partial products C R_1 … R_s: column a_{s+1} of the s-th is the local axis of slot s+1.
-        partial = np.broadcast_to(self.pre, (B, n_j, 3, 3))
-        local_axes = np.empty((B, n_j, elem.shape[2], 3))
-        for slot in range(elem.shape[2]):
-            local_axes[:, :, slot] = np.swapaxes(partial, -1, -2)[:, self._joint_range, self.slot_axis[:, slot]]
+        n_slots = elem.shape[2]
+        local_axes = np.empty((B, n_j, n_slots, 3))
+        local_axes[:, :, 0] = self._axes0
+        partial = self.pre @ elem[:, :, 0]
+        for slot in range(1, n_slots):
+            local_axes[:, :, slot] = partial.reshape(B, -1)[:, self._axis_gather[slot]]
             partial = partial @ elem[:, :, slot]
-        local_rot = partial @ np.swapaxes(self.pre, -1, -2)
-        vec = np.broadcast_to(self.offsets, (B, n_j, 3)).copy()
+        vec = np.empty((B, n_j, 3))
+        vec[:] = self.offsets
         if len(self.trans):
             vec[:, self.trans[:, 0], self.trans[:, 2]] += ch[:, self.trans[:, 1]]
         rot = np.empty((B, n_j + 1, 3, 3))
-        rot[:, n_j] = np.eye(3)
-        rot[:, :n_j] = local_rot
+        rot[:, n_j] = self._eye
+        rot[:, :n_j] = partial @ self._pre_t
         for anc in self._jumps:
             rot = rot[:, anc] @ rot
         pos = self._ancestry @ (rot[:, self._frame] @ vec[..., None])[..., 0]         # (B, n_j, 3)
@@ -281,15 +297,16 @@ class _KeypointKinematics:
         if len(self.rot_cols):
             # The axis of a rotation channel in world coordinates, and the point it turns about.
             axis = (rot[:, self._rot_parent] @ local_axes[:, self.rot_joint, self.rot_slot, :, None])[..., 0]
-            arm = key_pos[:, :, None, :] - pos[:, None, self._rot_pivot]                   # (B, K, n, 3)
-            a = axis[:, None]
-            cross = np.stack([a[..., 1] * arm[..., 2] - a[..., 2] * arm[..., 1],
-                              a[..., 2] * arm[..., 0] - a[..., 0] * arm[..., 2],
-                              a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]], axis=-2)  # (B, K, 3, n)
-            jac[..., self.rot_cols] = cross * self.rot_mask[None, :, None, :]
+            a = axis[:, self._pair_rot]                                                    # (B, P, 3)
+            arm = key_pos[:, self._pair_key] - pos[:, self._pair_pivot]                    # (B, P, 3)
+            cross = np.empty((arm.shape[1], B, 3))                                         # (P, B, 3)
+            cross[..., 0] = (a[..., 1] * arm[..., 2] - a[..., 2] * arm[..., 1]).T
+            cross[..., 1] = (a[..., 2] * arm[..., 0] - a[..., 0] * arm[..., 2]).T
+            cross[..., 2] = (a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]).T
+            jac[:, self._pair_key, :, self._pair_col] = cross
         if len(self.trans_cols):
             col = rot[:, self._trans_frame, :, self.trans_axis]                            # (n, B, 3)
-            jac[..., self.trans_cols] = np.moveaxis(col, 0, -1)[:, None] * self.trans_mask[None, :, None, :]
+            jac[..., self.trans_cols] = col.transpose(1, 2, 0)[:, None] * self.trans_mask[None, :, None, :]
         return key_pos, jac
 
 
@@ -358,10 +375,13 @@ class PosePrior:
         approximation of ``−∇² logp``; the ``v (D/2) ln σ²(x)`` term contributes its gradient only."""
         value, grad, scale, jx = self._residual_form(theta)
         curvature = np.zeros((self.dim, self.dim))
-        curvature[self._y, self._y] = np.diag(scale * scale)
+        y_index = np.arange(self._y.start, self._y.stop)
+        curvature[y_index, y_index] = scale * scale
         curvature[self._y, self._x] = scale[:, None] * jx
         curvature[self._x, self._y] = curvature[self._y, self._x].T
-        curvature[self._x, self._x] = jx.T @ jx + np.eye(jx.shape[1])
+        x_block = jx.T @ jx
+        x_block.flat[:: x_block.shape[0] + 1] += 1.0                    # + I, the |x|²/2 term
+        curvature[self._x, self._x] = x_block
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
@@ -447,6 +467,10 @@ class ReprojectionLikelihood:
         self.uv = uv[keep]
         self.confidence = conf[keep]
         self.n_visible = int(keep.sum())
+        # The Gaussian's weights do not depend on θ: computed once per frame instead of per evaluation.
+        s2 = self.sigma ** 2
+        self._gauss = (-self.confidence, 2 * s2, self.confidence / (2 * s2))
+        self._gauss_rows = np.repeat(np.sqrt(2 * self._gauss[2]), 2)[:, None]   # √(2w) per residual row
         key = tuple(self.joint_index.tolist())
         if self.n_visible and key not in self._kinematics:
             self._kinematics[key] = (_KeypointKinematics(self.skeleton, self.joint_index, self._chan),
@@ -466,15 +490,18 @@ class ReprojectionLikelihood:
     def channels(self, thetas) -> np.ndarray:
         """``(…, C)`` skeleton channels of parameter vectors ``(…, dim)``."""
         thetas = np.asarray(thetas, dtype=float)
-        out = np.broadcast_to(self._base, thetas.shape[:-1] + self._base.shape).copy()
+        out = np.empty(thetas.shape[:-1] + self._base.shape)
+        out[...] = self._base
         out[..., self._chan] = thetas[..., self._gy]
         return out
 
     def _weights(self, sq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-keypoint log density ``(…, K)`` and ``−d logp / d(|r|²)`` from squared residuals."""
-        s2 = self.sigma ** 2
+        """Per-keypoint log density ``(…, K)`` and ``−d logp / d(|r|²)`` (``(…, K)``, or ``(K,)`` that
+        broadcasts against it) from squared residuals."""
         if self.robust is None:
-            return -self.confidence * sq / (2 * s2), np.broadcast_to(self.confidence / (2 * s2), sq.shape)
+            neg_conf, two_s2, w = self._gauss
+            return neg_conf * sq / two_s2, w
+        s2 = self.sigma ** 2
         nu = self.robust
         value = -self.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))
         return value, self.confidence * (nu + 2) / (2 * (nu * s2 + sq))
@@ -525,7 +552,8 @@ class ReprojectionLikelihood:
         residual = self.uv - projected
         value, w = self._weights(np.sum(residual ** 2, axis=-1))
         grad[self._gy] = (2 * w[:, None] * residual).ravel() @ jac
-        weighted = np.repeat(np.sqrt(2 * w), 2)[:, None] * jac
+        rows = self._gauss_rows if self.robust is None else np.repeat(np.sqrt(2 * w), 2)[:, None]
+        weighted = rows * jac
         # G and y are the leading, adjacent blocks of θ (_blocks checks it), so _gy is a slice.
         block = slice(0, len(self._gy))
         curvature[block, block] = weighted.T @ weighted
@@ -602,6 +630,7 @@ class SecondOrderDynamics:
         if not (0.0 <= damping_G <= 1.0 and 0.0 <= damping_y <= 1.0):
             raise InputError(f"dampings must lie in [0, 1], got {damping_G}, {damping_y}")
         self.sigma = sigma
+        self._precision = 1.0 / sigma ** 2
         kappa = np.r_[np.full(6, float(damping_G)), np.full(len(sy), float(damping_y))]
         self.mean_theta = prev1.copy()
         self.mean_theta[self._gy] = prev1[self._gy] + kappa * (prev1[self._gy] - prev2[self._gy])
@@ -625,7 +654,7 @@ class SecondOrderDynamics:
         """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact."""
         value, grad = self.logp_and_grad(theta)
         curvature = np.zeros((self.dim, self.dim))
-        curvature[self._gy, self._gy] = 1.0 / self.sigma ** 2
+        curvature[self._gy, self._gy] = self._precision
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
@@ -668,7 +697,7 @@ class FramePosterior:
             if w:
                 v, g = c.logp_and_grad(theta)
                 value += w * v
-                grad += w * g
+                grad += g if w == 1.0 else w * g
         return value, grad
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
@@ -678,9 +707,10 @@ class FramePosterior:
         for w, c in zip(self._weights, self.components):
             if w:
                 v, g, h = c.logp_grad_and_curvature(theta)
+                # w * h is h when w = 1 (the posterior itself): skip the (dim, dim) product.
                 value += w * v
-                grad += w * g
-                curvature += w * h
+                grad += g if w == 1.0 else w * g
+                curvature += h if w == 1.0 else w * h
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:

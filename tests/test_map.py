@@ -149,7 +149,7 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     # Levenberg-Marquardt stops at a stationary point: the gradient is small against the curvature.
     _, grad, curv = posterior.logp_grad_and_curvature(theta)
     assert grad @ np.linalg.solve(curv, grad) < 2 * model.config.local_tol
-    lbfgs, _, lbfgs_evals = map_backend._lbfgs(model, posterior, start, 200)
+    lbfgs, lbfgs_evals = map_backend._lbfgs(model, posterior, start, 200)
     assert posterior.logp(lbfgs) == pytest.approx(value, abs=0.05) and evals < lbfgs_evals
     # The wide search runs only when the local search ends doubt_margin below the reference.
     never = replace(state, model=replace(model, config=replace(FAST, doubt_margin=np.inf)))
@@ -159,3 +159,42 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     assert wide.n_evaluations - state.n_evaluations > quick.n_evaluations - state.n_evaluations
     assert wide.estimate.log_posterior >= quick.estimate.log_posterior - 1e-9
     assert quick.reference_logp is not None
+    # Every start of the wide search ends with the local search on the posterior: a stationary point.
+    theta, value, _ = map_backend._wide_start(model, posterior, start)
+    _, grad, curv = posterior.logp_grad_and_curvature(theta)
+    assert value == pytest.approx(posterior.logp(theta))
+    assert grad @ np.linalg.solve(curv, grad) < 2 * model.config.local_tol
+
+
+def test_last_prediction_is_shared_and_read_only(walk, walk_obs):
+    import pickle
+
+    bundle, _ = walk
+    prior = bundle.prior
+    cached = map_backend.LastPrediction(prior)
+    x = prior.X[4] + 0.1
+    first = cached.predict_grad(x)
+    for got, ref in zip(first, prior.predict_grad(x)):
+        np.testing.assert_array_equal(got, ref)
+    assert cached.predict_grad(x.copy()) is first          # same point: the remembered answer
+    with pytest.raises(ValueError):
+        first[0][0] = 0.0                                   # read-only: a caller cannot corrupt it
+    other = cached.predict_grad(x + 0.1)
+    assert other is not first and not np.array_equal(other[0], first[0])
+    batch = cached.predict_grad(prior.X[:3])                # batches are not remembered
+    np.testing.assert_array_equal(batch[0], prior.predict_grad(prior.X[:3])[0])
+    assert cached.W is prior.W and map_backend.LastPrediction(cached).base is prior
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(cached)).predict_grad(x)[0], first[0])
+    # The tracker's pose prior and δ-coordinates share one LastPrediction.
+    obs, _ = walk_obs
+    model = map_backend.init(bundle, obs, config=FAST).model
+    posterior = map_backend.frame_posterior(model, obs.uv[0], obs.confidence[0])
+    assert posterior.components[1].prior is model.coords.prior
+
+
+def test_prior_weights_must_end_at_one(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    for weights in [(), (0.1, 0.5)]:
+        with pytest.raises(InputError, match="prior_weights"):
+            map_backend.init(bundle, obs, config=replace(FAST, prior_weights=weights))

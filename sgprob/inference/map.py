@@ -19,11 +19,12 @@ The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + Second
 3. **local search**: Levenberg-Marquardt from the best start with the Gauss-Newton curvature of the
    posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~10-20 evaluations;
 4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
-   average of the previous frames' log posteriors), the **wide search** runs - the previous default
-   tracker: the best ``n_starts`` starts, each by L-BFGS in the coordinates ``φ = [G, δ, x]``,
-   ``y = f(x) + σ(x) δ / W`` (the prior becomes ``|δ|²/2 + …``, unit-scaled), following a
-   continuation in the prior weight (``prior_weights``, ending at 1) so that the image can pull the
-   pose across the prior's ridges - and the best of all end points is kept.
+   average of the previous frames' log posteriors), the **wide search** runs: from each of the best
+   ``n_starts`` starts a continuation in the prior weight (``prior_weights``, ending at 1) - L-BFGS
+   in the coordinates ``φ = [G, δ, x]``, ``y = f(x) + σ(x) δ / W`` (the prior becomes
+   ``|δ|²/2 + …``, unit-scaled) with the prior relaxed, so that the image can pull the pose across
+   the prior's ridges, then the local search on the posterior itself - and the best of all end
+   points is kept.
 
 On the benchmark the local search ends where the wide search does on every frame that passes the
 test; the wide search matters in the fast golf downswing, where the constant-velocity prediction is
@@ -71,12 +72,15 @@ class MapConfig:
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
         by the wide search (the best-ranked ones).
-    prior_weights: continuation schedule of the prior weight in the wide search (the last one should be 1).
+    prior_weights: continuation schedule of the prior weight (the searches of frames 0-1 and the wide
+        search); it must end at 1, the posterior itself.
     reparametrize: the wide search's L-BFGS optimises ``[G, δ, x]`` (True) or ``[G, y, x]`` (False).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
-    maxiter: L-BFGS iterations per stage of the wide search. init_root_iters: iterations of the
-        root-only fits. init_candidates: training poses kept from the root-only fits of frames 0 and 1.
+    maxiter: L-BFGS iterations per stage of the search of frames 0 and 1, and per frame without a
+        prior. wide_maxiter: L-BFGS iterations per relaxed stage of the wide search (frames ≥ 2).
+        init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
+        from the root-only fits of frames 0 and 1.
     local_maxiter, local_tol: Levenberg-Marquardt steps of the local search, and its stopping gain
         (nats predicted by the quadratic model).
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
@@ -98,6 +102,7 @@ class MapConfig:
     reparametrize: bool = True
     variance_weight: float = 0.5
     maxiter: int = 60
+    wide_maxiter: int = 30
     init_root_iters: int = 40
     init_candidates: int = 3
     local_maxiter: int = 50
@@ -153,35 +158,61 @@ class MapState:
     reference_logp: float | None = None
 
 
+class LastPrediction:
+    """A latent prior whose single-point ``predict_grad`` remembers its last answer.
+
+    An L-BFGS evaluation in φ maps φ to θ, evaluates the pose prior at θ and pulls the gradient back,
+    all at the same x: sharing this object between :class:`DeltaCoordinates` and the frame's
+    :class:`PosePrior` makes that one ``predict_grad``, not one per use. The remembered arrays are
+    read-only. Everything else is the wrapped prior's (attribute access is delegated).
+    """
+
+    def __init__(self, prior):
+        self.base = prior.base if isinstance(prior, LastPrediction) else prior
+        self._last = (None, None)
+
+    def __getattr__(self, name):
+        # Only reached for names this object lacks; its own (and dunder lookups while unpickling,
+        # before __dict__ is restored) must not recurse into the delegation.
+        if name.startswith("__") or name in ("base", "_last"):
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+    def predict_grad(self, x):
+        """``base.predict_grad(x)``; for one point ``(q,)`` the last result is reused for the same x."""
+        x = np.asarray(x, dtype=float)
+        if x.ndim != 1:
+            return self.base.predict_grad(x)
+        key = x.tobytes()
+        if key != self._last[0]:
+            out = self.base.predict_grad(x)
+            for a in out:
+                a.setflags(write=False)
+            self._last = (key, out)
+        return self._last[1]
+
+
 class DeltaCoordinates:
     """``θ = [G, y, x] ↔ φ = [G, δ, x]`` with ``y = f(x) + s(x) ⊙ δ``, ``s(x) = σ(x) / W``.
 
     In φ the SGPLVM term ``|W(y − f(x))|²/(2σ²(x))`` is ``|δ|²/2``: unit curvature, whereas in θ it
     is ``W²/σ²`` per angle, 1-2 orders of magnitude stiffer than the image term. f, σ² and their
-    derivatives come from ``prior.predict_grad``.
+    derivatives come from ``prior.predict_grad``; ``self.prior`` is the prior as a
+    :class:`LastPrediction`, to be shared with the density evaluated in φ.
     """
 
     def __init__(self, prior, params: ParameterLayout):
-        self.prior = prior
+        self.prior = LastPrediction(prior)
         self.params = params
         self.dim = params.size
         self._G = params.slices["G"]
         self._y = params.slices["y"]
         self._x = params.slices["x"]
-        self._last = (None, None)
 
     def _predict(self, x):
-        # An optimiser's evaluation maps φ to θ and then pulls the gradient back at the same x:
-        # the last single-point prediction is kept so that it costs one predict_grad, not two.
-        key = x.tobytes() if x.ndim == 1 else None
-        if key is not None and key == self._last[0]:
-            return self._last[1]
         mean, var, dmean, dvar = self.prior.predict_grad(x)
         sd = np.sqrt(var)
-        out = mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
-        if key is not None:
-            self._last = (key, out)
-        return out
+        return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
 
     def to_theta(self, phi):
         phi = np.asarray(phi, dtype=float)
@@ -238,6 +269,8 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     ``init`` root pose (the MAP tracker does not search over the root's initial placement).
     """
     config = config or MapConfig()
+    if not config.prior_weights or config.prior_weights[-1] != 1.0:
+        raise InputError(f"config.prior_weights must end at 1 (the posterior itself), got {config.prior_weights}")
     prior, skeleton, layout, train_y = _bundle_parts(bundle)
     kidx = _keypoint_indices(skeleton, observations.keypoints)
     if observations.init is None:
@@ -282,7 +315,9 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
     weight = cfg.variance_weight if variance_weight is None else variance_weight
     components = [model.likelihood.with_observations(uv, confidence)]
     if model.prior is not None:
-        components.append(PosePrior(model.prior, model.params, weight))
+        # In the φ coordinates the prior shares its last prediction with them (LastPrediction).
+        prior = model.coords.prior if model.coords is not None else model.prior
+        components.append(PosePrior(prior, model.params, weight))
     history = tuple(history)
     if len(history) >= 2:
         components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
@@ -316,7 +351,9 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     for _ in range(cfg.local_maxiter):
         d = np.diag(curv)
         # The relative floor keeps diag(H) + λ positive where a block (e.g. an unseen angle) has no curvature.
-        step = np.linalg.solve(curv + np.diag(lam * (d + 1e-9 * (1.0 + d.max()))), grad)
+        damped = curv.copy()
+        damped.flat[:: len(d) + 1] += lam * (d + 1e-9 * (1.0 + d.max()))
+        step = np.linalg.solve(damped, grad)
         predicted = grad @ step - 0.5 * step @ curv @ step
         if predicted < cfg.local_tol:
             break
@@ -333,10 +370,10 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     return theta, float(value), evals
 
 
-def _lbfgs(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, float, int]:
+def _lbfgs(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, int]:
     """L-BFGS from θ0 on ``density`` (in φ coordinates when the model has them).
 
-    Returns ``(θ, logp(θ), evaluations)``. Non-finite values (a joint crossing the camera plane) are
+    Returns ``(θ, evaluations)``. Non-finite values (a joint crossing the camera plane) are
     reported to L-BFGS as a very poor point so the line search backs off instead of aborting.
     """
     target = model.coords.wrap(density) if model.coords is not None else density
@@ -353,24 +390,43 @@ def _lbfgs(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[
     res = minimize(objective, u0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter, "gtol": 1e-6})
     u = res.x if np.isfinite(res.fun) and res.fun < 1e300 else u0
     theta = model.coords.to_theta(u) if model.coords is not None else u
-    return theta, float(density.logp(theta)), count[0]
+    return theta, count[0]
 
 
 def _continuation(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """L-BFGS through the prior weights (``prior_weights``, ``maxiter`` iterations each) -> ``(θ, logp(θ),
+    evaluations)``: the search of frames 0 and 1 from each candidate, and of every frame without a prior."""
     theta, evals = theta0, 0
     weights = model.config.prior_weights if model.prior is not None else (1.0,)
     for w in weights:
-        theta, _, n = _lbfgs(model, posterior.with_prior_weight(w), theta, model.config.maxiter)
+        theta, n = _lbfgs(model, posterior.with_prior_weight(w), theta, model.config.maxiter)
         evals += n
     return theta, float(posterior.logp(theta)), evals
 
 
-def _best_of(model: MapModel, posterior: FramePosterior, starts: np.ndarray) -> tuple[np.ndarray, float, int]:
-    """Rank ``starts (S, dim)`` by the posterior, optimise the best ``n_starts``, keep the best result."""
-    order = np.argsort(-np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf))
-    best, best_value, evals = starts[order[0]], -np.inf, 0
-    for i in order[: model.config.n_starts]:
-        theta, value, n = _continuation(model, posterior, starts[i])
+def _wide_start(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """One start of the wide search (frames ≥ 2, with a prior) -> ``(θ, logp(θ), evaluations)``.
+
+    L-BFGS (in φ) at each relaxed prior weight of ``prior_weights`` (``wide_maxiter`` iterations), then
+    the local search on the posterior itself. L-BFGS is the explorer (with the prior relaxed the image
+    pulls the pose across the prior's ridges); as the weight-1 stage it used to run all of its 60
+    iterations without converging, where Levenberg-Marquardt converges in ~15 evaluations
+    (docs/tracking.md, "Second speed pass").
+    """
+    cfg = model.config
+    theta, evals = theta0, 0
+    for w in cfg.prior_weights[:-1]:
+        theta, n = _lbfgs(model, posterior.with_prior_weight(w), theta, cfg.wide_maxiter)
+        evals += n
+    theta, value, n = _local_search(model, posterior, theta)
+    return theta, value, evals + n
+
+
+def _best_of(model: MapModel, posterior: FramePosterior, ranked: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Optimise the best ``n_starts`` of ``ranked (S, dim)`` (starts, best first), keep the best result."""
+    best, best_value, evals = ranked[0], -np.inf, 0
+    for start in ranked[: model.config.n_starts]:
+        theta, value, n = _wide_start(model, posterior, start)
         evals += n
         if value > best_value:
             best, best_value = theta, value
@@ -386,11 +442,11 @@ def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, refe
     better one is kept. A non-finite local result is always doubtful.
     Returns ``(θ, logp(θ), evaluations, whether the wide search ran)``.
     """
-    order = np.argsort(-np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf))
-    theta, value, evals = _local_search(model, posterior, starts[order[0]])
+    ranked = starts[np.argsort(-np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf))]
+    theta, value, evals = _local_search(model, posterior, ranked[0])
     doubtful = reference is not None and not value >= reference - model.config.doubt_margin
     if doubtful:
-        wide, wide_value, n = _best_of(model, posterior, starts)
+        wide, wide_value, n = _best_of(model, posterior, ranked)
         evals += n
         if wide_value > value:
             theta, value = wide, wide_value

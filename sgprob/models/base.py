@@ -81,6 +81,10 @@ class LatentPrior:
         """x (B,q) -> (dmean/dx (B,D,q), dvar/dx (B,q))."""
         raise NotImplementedError
 
+    def _mean_var_grad(self, x):
+        """x (B,q) -> ``_mean_var(x) + _dmean_dx(x)``; a subclass may share work between them."""
+        return self._mean_var(x) + self._dmean_dx(x)
+
     # -- shape handling ------------------------------------------------------------------
     @property
     def latent_dim(self) -> int:
@@ -130,8 +134,7 @@ class LatentPrior:
     def predict_grad(self, x):
         """Return ``(mean (...,D), var (...,), dmean/dx (...,D,q), dvar/dx (...,q))``."""
         x2, bs = self._latents(x)
-        m, v = self._mean_var(x2)
-        dm, dv = self._dmean_dx(x2)
+        m, v, dm, dv = self._mean_var_grad(x2)
         D, q = self.pose_dim, self.latent_dim
         return m.reshape(bs + (D,)), v.reshape(bs), dm.reshape(bs + (D, q)), dv.reshape(bs + (q,))
 

@@ -77,9 +77,11 @@ def stable_cholesky(K, what="kernel matrix"):
     raise np.linalg.LinAlgError(f"{what} is not positive definite even with jitter")
 
 
-def rbf(X1, X2, gamma):
-    """``exp(-gamma/2 |x1 - x2|^2)`` for X1 (n,q), X2 (m,q) -> (n,m)."""
-    d2 = (X1 * X1).sum(1)[:, None] + (X2 * X2).sum(1)[None] - 2 * X1 @ X2.T
+def rbf(X1, X2, gamma, X2_sq=None):
+    """``exp(-gamma/2 |x1 - x2|^2)`` for X1 (n,q), X2 (m,q) -> (n,m); ``X2_sq (m,)`` = ``|x2|^2`` if
+    precomputed (prediction reuses that of the active set)."""
+    X2_sq = (X2 * X2).sum(1) if X2_sq is None else X2_sq
+    d2 = (X1 * X1).sum(1)[:, None] + X2_sq[None] - 2 * X1 @ X2.T
     return np.exp(-0.5 * gamma * np.maximum(d2, 0.0))
 
 
@@ -314,6 +316,7 @@ class SGPLVM(LatentPrior):
         K = self.alpha * rbf(XA, XA, self.gamma) + np.eye(len(XA)) / self.beta
         Lc = stable_cholesky(K, "active-set kernel matrix")
         self._XA = XA
+        self._XA_sq = (XA * XA).sum(1)
         self._Kinv = cho_solve((Lc, True), np.eye(len(XA)))
         self._Kinv = 0.5 * (self._Kinv + self._Kinv.T)
         self._KinvY = self._Kinv @ (self.Y[self.active] - self.mean)
@@ -321,13 +324,21 @@ class SGPLVM(LatentPrior):
 
     # -- prediction (eqs. 6, 7) ---------------------------------------------------------
     def _kvec(self, x):
-        return self.alpha * rbf(x, self._XA, self.gamma)  # (B, M)
+        return self.alpha * rbf(x, self._XA, self.gamma, self._XA_sq)  # (B, M)
 
     def _mean_var(self, x):
-        k = self._kvec(x)
+        return self._mean_var_from(self._kvec(x))
+
+    def _mean_var_from(self, k):
         mean = self.mean + k @ self._KinvY
         var = self._kxx - ((k @ self._Kinv) * k).sum(1)
         return mean, np.maximum(var, 1e-12 * self._kxx)
+
+    def _mean_var_grad(self, x):
+        # One kernel vector for the prediction and its derivatives (predict_grad's hot path).
+        k = self._kvec(x)
+        mean, var = self._mean_var_from(k)
+        return (mean, var) + self._dmean_dx_from(x, k)
 
     def _mean_var_pullback(self, x):
         k = self._kvec(x)
@@ -344,7 +355,9 @@ class SGPLVM(LatentPrior):
         return mean, var, pullback
 
     def _dmean_dx(self, x):
-        k = self._kvec(x)
+        return self._dmean_dx_from(x, self._kvec(x))
+
+    def _dmean_dx_from(self, x, k):
         dk = -self.gamma * (x[:, None, :] - self._XA[None]) * k[..., None]  # (B, M, q)
         dmean = np.einsum("bmq,md->bdq", dk, self._KinvY)
         dvar = -2.0 * np.einsum("bm,bmq->bq", k @ self._Kinv, dk)
