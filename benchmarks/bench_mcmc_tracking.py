@@ -22,6 +22,8 @@ Run (2 cores)::
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts cost,jobs --frames 20 --out mcmc_cost.json
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc --draws 200 --jobs 2 --out mcmc_sbc.json
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts walk --frames 40 --out mcmc_walk.json
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc --latent isotropic \
+        --config '{"latent_weight": 0.1, "independence_weight": 0.8}'      # with the latent moves
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -36,6 +38,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +106,7 @@ def part_cost(args) -> dict:
     out = {}
     for history in ("gaussian", "map"):
         started = time.perf_counter()
-        result = pm.track(bundle, obs, rng=0, n_jobs=1, config=pm.McmcConfig(history=history))
+        result = pm.track(bundle, obs, rng=0, n_jobs=1, config=replace(args.mcmc, history=history))
         out[history] = summarise(result, truth)
         out[history]["wall_s"] = time.perf_counter() - started
     return out
@@ -115,7 +118,7 @@ def part_jobs(args) -> dict:
     results = {}
     for n in (1, 2):
         started = time.perf_counter()
-        results[n] = pm.track(bundle, obs, rng=0, n_jobs=n, config=pm.McmcConfig(history="map"))
+        results[n] = pm.track(bundle, obs, rng=0, n_jobs=n, config=replace(args.mcmc, history="map"))
         walls[n] = time.perf_counter() - started
     map_total = float(np.sum(results[1].extras["map_runtime_s"]))
     s1, s2 = walls[1] - map_total, walls[2] - map_total
@@ -126,7 +129,7 @@ def part_jobs(args) -> dict:
 
 def part_walk(args) -> dict:
     bundle, obs, truth = walk(args.frames)
-    return {history: summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs, config=pm.McmcConfig(history=history)),
+    return {history: summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs, config=replace(args.mcmc, history=history)),
                                truth) for history in ("gaussian", "map")}
 
 
@@ -137,7 +140,8 @@ def part_sbc(args) -> dict:
     for latent in args.latent.split(","):
         started = time.perf_counter()
         cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0,
-                           joints=["Head_end", "LeftHand", "RightFoot"], n_jobs=args.jobs, latent=latent)
+                           joints=["Head_end", "LeftHand", "RightFoot"], n_jobs=args.jobs, latent=latent,
+                           config=args.mcmc)
         p = cal.rank_pvalues(bins=10)
         out[latent] = {"draws": args.draws, "wall_s": time.perf_counter() - started,
                        "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
@@ -168,8 +172,10 @@ def main() -> None:
     parser.add_argument("--latent", default="isotropic,training",
                         help="latent densities of the sbc part (pose_mcmc.calibrate's latent)")
     parser.add_argument("--out", default="bench_mcmc_tracking.json")
+    parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields (every part)")
     args = parser.parse_args()
-    report = {}
+    args.mcmc = pm.McmcConfig(**json.loads(args.config))
+    report = {"config": json.loads(args.config)}
     for name in args.parts.split(","):
         report[name] = PARTS[name](args)
         print(name, json.dumps(report[name], indent=1), flush=True)

@@ -90,7 +90,10 @@ class McmcConfig:
     init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
     independence_weight: probability of the Student-t independence move at a step.
     latent_weight: probability of a :class:`LatentPriorMove` (with a prior only; its two variants,
-        δ kept and y kept, share it); the local move takes the remaining probability.
+        δ kept and y kept, share it); the local move takes the remaining probability. Off by default:
+        in tracking it lengthened the chains 1.3-1.6x for no change of coverage, and it only partly
+        repairs the isotropic-latent calibration (``docs/uncertainty.md``); 0.1 (with
+        ``independence_weight = 0.8``) is the setting measured there.
     proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
@@ -111,8 +114,8 @@ class McmcConfig:
     pilot_walkers: int | None = None
     n_walkers: int | None = 16
     init_scale: float = 0.1
-    independence_weight: float = 0.8
-    latent_weight: float = 0.1
+    independence_weight: float = 0.9
+    latent_weight: float = 0.0
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
     block_steps: int = 64
