@@ -125,11 +125,18 @@ def cmd_track(args: argparse.Namespace) -> str:
 
         config = PFConfig(move_steps=args.move_steps)
     if args.history is not None:
-        if args.backend != "mcmc":
-            raise InputError("--history applies to --backend mcmc only")
-        from sgprob.inference.pose_mcmc import McmcConfig
+        choices = {"mcmc": ("gaussian", "map"), "map": ("map", "laplace")}.get(args.backend, ())
+        if args.history not in choices:
+            raise InputError(f"--history {args.history} does not apply to --backend {args.backend} "
+                             "(mcmc: gaussian or map; map: map or laplace)")
+        if args.backend == "mcmc":
+            from sgprob.inference.pose_mcmc import McmcConfig
 
-        config = McmcConfig(history=args.history)
+            config = McmcConfig(history=args.history)
+        else:
+            from sgprob.inference.map import MapConfig
+
+            config = MapConfig(history=args.history)
     bundle = load_model(args.model)
     observations = read_observations(args.observations, skeleton=bundle.skeleton)
     result = track(
@@ -271,9 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("--particles", type=int, default=1000, help="particle-filter size")
     trk.add_argument("--move-steps", type=int, default=0,
                      help="pf: random-walk Metropolis steps per particle and frame (resample-move; 0: off)")
-    trk.add_argument("--history", choices=["gaussian", "map"], default=None,
-                     help="mcmc: condition each frame on a Gaussian propagated from the previous frames' draws "
-                          "(default) or on their MAP estimates (eq. 9)")
+    trk.add_argument("--history", choices=["gaussian", "map", "laplace"], default=None,
+                     help="what each frame's dynamics are conditioned on. mcmc: a Gaussian propagated from the "
+                          "previous frames' draws (default) or their MAP estimates (map, eq. 9); map backend: "
+                          "the previous estimates (map, default) or a Gaussian from their Laplace approximations")
     trk.add_argument("--jobs", type=int, default=1,
                      help="worker processes (mcmc with --history map, whose frames are independent)")
     trk.add_argument("--seed", type=int, default=0)

@@ -674,9 +674,11 @@ class GaussianPrediction:
     ----------
     mean: ``(6+D,)``; cov: ``(6+D, 6+D)`` symmetric positive definite.
     params: the :class:`ParameterLayout` of θ.
+    template: optional ``(dim,)`` θ whose latent block fills :attr:`mean_theta` (e.g. the previous
+        frame's, as :class:`SecondOrderDynamics` does); zeros if None.
     """
 
-    def __init__(self, mean, cov, params: ParameterLayout):
+    def __init__(self, mean, cov, params: ParameterLayout, template=None):
         sl_G, sl_y, _ = _blocks(params)
         self.params = params
         self.dim = params.size
@@ -693,6 +695,8 @@ class GaussianPrediction:
         except np.linalg.LinAlgError:
             raise InputError("cov must be positive definite") from None
         self.cov = cov
+        self.mean_theta = np.zeros(self.dim) if template is None else _as_theta(template, self.dim).copy()
+        self.mean_theta[self._gy] = self.mean
         # Whitening z = L^-1 (θ − mean) as one matrix: the batched value is then a single matmul.
         self._white = np.linalg.inv(chol)
         self.precision = self._white.T @ self._white

@@ -198,3 +198,33 @@ def test_prior_weights_must_end_at_one(walk, walk_obs):
     for weights in [(), (0.1, 0.5)]:
         with pytest.raises(InputError, match="prior_weights"):
             map_backend.init(bundle, obs, config=replace(FAST, prior_weights=weights))
+
+
+def test_laplace_history(walk, walk_obs):
+    """history="laplace": frame 0 (no dynamics) is the same as with the MAP history, later frames are
+    conditioned on the propagated Gaussian (a different track, still far better than no prior; which
+    history is more accurate is the benchmark's question: on this short segment the MAP history's, 32
+    against 51 mm), missing frames included; the state carries a two-frame Gaussian whose covariance is
+    positive definite."""
+    bundle, _ = walk
+    obs, truth = walk_obs
+    laplace = replace(FAST, history="laplace")
+    by_map = map_backend.track(bundle, obs, config=FAST)
+    result = map_backend.track(bundle, obs, config=laplace)
+    np.testing.assert_allclose(result.joints3d[0], by_map.joints3d[0])
+    assert not np.allclose(result.joints3d[2:], by_map.joints3d[2:])
+    no_prior = map_backend.track(bundle, obs, use_prior=False, config=laplace)
+    assert 2 * evaluate(truth, result)["root_relative_mpjpe_mm"] < evaluate(truth, no_prior)["root_relative_mpjpe_mm"]
+    state = map_backend.init(bundle, obs, config=laplace)
+    for t in range(3):
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+    assert state.gaussian.frames == 2 and np.all(np.linalg.eigvalsh(state.gaussian.cov) > 0)
+    uv, conf = obs.uv.copy(), obs.confidence.copy()
+    uv[[0, 6]], conf[[0, 6]] = np.nan, 0.0
+    holes = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
+                         uv=uv, confidence=conf, init=obs.init)
+    bridged = map_backend.track(bundle, holes, config=laplace)
+    np.testing.assert_array_equal(bridged.extras["missing_frames"], [0, 6])
+    assert np.all(np.isfinite(bridged.joints3d))
+    with pytest.raises(InputError):
+        map_backend.MapConfig(history="smoothed")

@@ -375,4 +375,7 @@ def test_cli_history_option(tmp_path, capsys):
     assert load_result(out).n_frames == 3
     assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "gaussian",
                  "--out", str(out)]) == 2
-    assert "--backend mcmc only" in capsys.readouterr().err
+    assert "does not apply to --backend map" in capsys.readouterr().err
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "laplace",
+                 "--quiet", "--out", str(out)]) == 0
+    assert load_result(out).backend == "map"

@@ -36,6 +36,10 @@ and the best few are optimised in full by the wide search. Frames where every ke
 predicted from the dynamics (pulled onto the prior by the local search) and flagged in
 ``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
 dynamics prediction.
+
+``MapConfig(history="laplace")`` (opt-in) conditions each frame on a Gaussian over the previous two frames'
+``[G, y]`` built from their Laplace approximations (:func:`laplace_state_moments`, propagated by
+:mod:`sgprob.inference.history`) instead of on their estimates (:func:`gaussian_dynamics`).
 """
 
 from __future__ import annotations
@@ -49,15 +53,18 @@ from scipy.optimize import minimize
 from sgprob.blas import single_blas_thread
 from sgprob.densities import (
     FramePosterior,
+    GaussianPrediction,
     PosePrior,
     ReprojectionLikelihood,
     SecondOrderDynamics,
     frame_layout,
 )
 from sgprob.errors import InputError
+from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout, Reparametrized
 
-__all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "init", "step", "track"]
+__all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
+           "laplace_state_moments", "step", "track"]
 
 
 @dataclass(frozen=True)
@@ -86,6 +93,12 @@ class MapConfig:
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
         ``doubt_margin`` nats below the reference, an exponential moving average (weight
         ``reference_decay`` on the past) of the tracked frames' log posteriors.
+    history: what the dynamics of frame t are conditioned on. ``"map"``: the previous two estimates
+        (eq. 9); ``"laplace"``: a Gaussian over the previous two frames' ``[G, y]`` built from each
+        frame's Laplace approximation at its estimate (covariance = inverse Gauss-Newton curvature) and
+        propagated by :mod:`sgprob.inference.history`, so that what the images left uncertain (the
+        root's depth) stays uncertain in the prediction. Needs a prior (without one, the angles no
+        keypoint sees have no curvature); with ``use_prior=False`` the history is ``"map"``.
     """
 
     sigma_px: float = 3.0
@@ -109,6 +122,11 @@ class MapConfig:
     local_tol: float = 1e-3
     doubt_margin: float = 20.0
     reference_decay: float = 0.8
+    history: str = "map"
+
+    def __post_init__(self):
+        if self.history not in ("map", "laplace"):
+            raise InputError(f"history must be 'map' or 'laplace', got {self.history!r}")
 
 
 @dataclass
@@ -156,6 +174,7 @@ class MapState:
     estimate: FrameEstimate | None = None
     n_evaluations: int = field(default=0)
     reference_logp: float | None = None
+    gaussian: GaussianHistory | None = None       # MapConfig.history = "laplace" only
 
 
 class LastPrediction:
@@ -303,13 +322,14 @@ def _pack(model: MapModel, G, y, x) -> np.ndarray:
 
 
 def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight: float | None = None,
-                    extra_components=()) -> FramePosterior:
+                    extra_components=(), dynamics=None) -> FramePosterior:
     """The posterior of one frame (eqs. 8-9) for ``uv (K, 2)``, ``confidence (K,)``.
 
     Components, in this order: the reprojection likelihood, the pose prior (when the model has one;
     ``variance_weight`` defaults to the config's), the dynamics, then ``extra_components``. ``history``
     holds the previous frames' θ: two give the second-order dynamics, one the looser zero-velocity
-    dynamics of frame 1, none no dynamics. The MCMC backend samples exactly this density.
+    dynamics of frame 1, none no dynamics. ``dynamics``, if given, is used instead (e.g. the
+    :func:`gaussian_dynamics` of a Gaussian history). The MCMC backend samples exactly this density.
     """
     cfg = model.config
     weight = cfg.variance_weight if variance_weight is None else variance_weight
@@ -319,7 +339,9 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
         prior = model.coords.prior if model.coords is not None else model.prior
         components.append(PosePrior(prior, model.params, weight))
     history = tuple(history)
-    if len(history) >= 2:
+    if dynamics is not None:
+        components.append(dynamics)
+    elif len(history) >= 2:
         components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
                                               model.params, cfg.damping_G, cfg.damping_y))
     elif len(history) == 1:
@@ -328,6 +350,31 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
                                               model.params))
     components.extend(extra_components)
     return FramePosterior(components)
+
+
+def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tuple:
+    """The dynamics term of the next frame with the Gaussian ``history`` integrated out (eq. 11 with
+    the model's σ and damping; after one frame the looser zero-velocity dynamics of frame 1) ->
+    ``(GaussianPrediction, A, Q)``; ``A`` and ``Q`` are what :meth:`GaussianHistory.update` needs.
+    ``template``: a θ whose latent fills the prediction's ``mean_theta``."""
+    cfg = model.config
+    n = model.params.slices["y"].stop
+    kappa = np.r_[np.full(6, cfg.damping_G), np.full(n - 6, cfg.damping_y)]
+    scale = cfg.first_frame_sigma_scale if history.frames == 1 else 1.0
+    noise = np.diag((scale * np.r_[model.sigma_G, model.sigma_y]) ** 2)
+    A = history.transition(kappa)
+    mean, cov = history.predict(A, noise)
+    return GaussianPrediction(mean, cov, model.params, template), A, noise
+
+
+def laplace_state_moments(posterior: FramePosterior, theta, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean ``θ[:n]`` and covariance of the ``[G, y]`` block (the first n values of θ) of the Laplace
+    approximation at ``theta``: the inverse of the posterior's Gauss-Newton curvature."""
+    curvature = posterior.logp_grad_and_curvature(theta)[2]
+    # A tiny ridge keeps it invertible where nothing constrains θ (a frame 0 with every keypoint missing):
+    # there the variance becomes huge, i.e. the next frame's prediction ignores that direction.
+    cov = np.linalg.inv(curvature + 1e-12 * np.trace(curvature) * np.eye(len(curvature)))[:n, :n]
+    return np.asarray(theta[:n], dtype=float), 0.5 * (cov + cov.T)
 
 
 def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
@@ -517,7 +564,11 @@ def step(state: MapState, uv, confidence) -> MapState:
         raise InputError(f"frame {state.t}: expected uv ({K}, 2) and confidence ({K},), "
                          f"got {uv.shape} and {confidence.shape}")
     history = state.history
-    posterior = frame_posterior(model, uv, confidence, history)
+    laplace = cfg.history == "laplace" and model.prior is not None
+    dynamics = None
+    if laplace and state.gaussian is not None:
+        dynamics, A, noise = gaussian_dynamics(model, state.gaussian, history[-1])
+    posterior = frame_posterior(model, uv, confidence, history, dynamics=dynamics)
     likelihood, components = posterior.components[0], posterior.components
     missing = likelihood.n_visible == 0
 
@@ -541,9 +592,13 @@ def step(state: MapState, uv, confidence) -> MapState:
     if not missing and len(history) >= 2 and np.isfinite(value):
         reference = value if reference is None else \
             cfg.reference_decay * reference + (1 - cfg.reference_decay) * value
+    gaussian = state.gaussian
+    if laplace:
+        moments = laplace_state_moments(posterior, theta, model.params.slices["y"].stop)
+        gaussian = GaussianHistory.start(*moments) if gaussian is None else gaussian.update(A, noise, *moments)
     estimate = FrameEstimate(theta, value, time.perf_counter() - started, missing, evals, wide)
     return replace(state, t=state.t + 1, history=(history + (theta,))[-2:], estimate=estimate,
-                   n_evaluations=state.n_evaluations + evals, reference_logp=reference)
+                   n_evaluations=state.n_evaluations + evals, reference_logp=reference, gaussian=gaussian)
 
 
 def _predict_missing(model: MapModel, posterior: FramePosterior, history) -> tuple[np.ndarray, int]:

@@ -43,12 +43,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from sgprob.blas import single_blas_thread
-from sgprob.densities import (
-    FramePosterior,
-    GaussianPrediction,
-    PosePrior,
-    ReprojectionLikelihood,
-)
+from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
@@ -593,23 +588,15 @@ def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, rng) 
     in :func:`map_backend.frame_posterior`. Besides the MAP estimate, the prediction's mean (with the
     MAP's latent) is a start point of each frame's sampler.
     """
-    cfg = model.config
     n = model.params.slices["y"].stop
-    kappa = np.r_[np.full(6, cfg.damping_G), np.full(n - 6, cfg.damping_y)]
-    noise = np.diag(np.r_[model.sigma_G, model.sigma_y] ** 2)
     history, out = None, []
     for job, r in zip(jobs, mcmc.spawn_generators(rng, len(jobs))):
         if history is not None:
-            A = history.transition(kappa)
-            q = noise * (cfg.first_frame_sigma_scale ** 2 if history.frames == 1 else 1.0)
-            mean, cov = history.predict(A, q)
-            predicted = job.theta_map.copy()
-            predicted[:n] = mean
-            job = replace(job, history=(), extra=job.extra + (GaussianPrediction(mean, cov, model.params),),
-                          other_starts=(predicted,))
+            dynamics, A, noise = map_backend.gaussian_dynamics(model, history, job.theta_map)
+            job = replace(job, history=(), extra=job.extra + (dynamics,), other_starts=(dynamics.mean_theta,))
         summary = _sample_job(job, r)
         moments = summary.theta_mean[:n], summary.state_cov
-        history = GaussianHistory.start(*moments) if history is None else history.update(A, q, *moments)
+        history = GaussianHistory.start(*moments) if history is None else history.update(A, noise, *moments)
         out.append(summary)
     return out
 
