@@ -3,10 +3,13 @@
 Each frame t has the posterior the MAP tracker (:mod:`sgprob.inference.map`) works with,
 ``p(G_t, y_t, x_t | I_t, θ̂_{t−1}, θ̂_{t−2}) ∝ p(I_t | G_t, y_t) · exp(−L(x_t, y_t)) · p_dyn(G_t, y_t | θ̂_{t−1}, θ̂_{t−2})``
 (:class:`~sgprob.densities.FramePosterior`: reprojection likelihood, SGPLVM/PPCA pose prior, second-order
-dynamics), conditioned - as in eq. 9 - on the previous frames' *MAP* estimates θ̂. Procedure::
+dynamics), conditioned - as in eq. 9 - on the previous frames' *MAP* estimates θ̂ (``history="map"``) or, by
+default, on a Gaussian over the previous frames' states propagated from their draws (``history="gaussian"``,
+:mod:`sgprob.inference.history`: p_dyn becomes the prediction with that Gaussian integrated out). Procedure::
 
-    MAP pass (map.init / map.step over all frames)   -> θ̂_t for every t, hence every frame's conditioning
-    for every frame t (independent given the θ̂; spread over processes by mcmc.map_frames):
+    MAP pass (map.init / map.step over all frames)   -> θ̂_t for every t: start points (and, for "map", the conditioning)
+    for every frame t ("map": independent given the θ̂, spread over processes by mcmc.map_frames;
+                       "gaussian": in order, each frame's draws updating the next one's prediction):
         φ-density: θ = [G, y, x] -> φ = [G, δ, x], y = f(x) + σ(x)/W ⊙ δ, with log|det dθ/dφ|
         mode in φ (L-BFGS from θ̂_t), Laplace approximation there: φ = φ̂ + L u, u ≈ N(0, I)
         pilot: a large emcee ensemble in u (DEMove + an independence move from a Student-t on u + latent
