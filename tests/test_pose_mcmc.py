@@ -145,43 +145,44 @@ def test_independence_move_samples_a_gaussian(moves):
     np.testing.assert_allclose(np.cov(res.samples.T), target.cov, atol=0.1 * np.abs(target.cov).max())
 
 
-class _CurvedPrior:
-    """A 1-D pose model ``y ~ N(f(x), σ²(x)/W²)`` whose mean and variance both change with x."""
-
-    W = np.array([2.0])
-    pose_dim = 1
-
-    def predict(self, x):
-        x = np.asarray(x, dtype=float)[..., 0]
-        return np.sin(2 * x)[..., None], 0.05 + x ** 2
-
-
-class _CurvedPosterior:
-    """The φ = [δ, x] density of ``N(x; 0, 1) · N(y; f(x), σ²(x)/W²) · N(y; 0.5, 0.3²)`` (an "image"
-    term on y), with the change-of-variables term, and its moments of θ = (y, x) by quadrature."""
+class _CurvedTarget:
+    """``N(x; 0, 1) · N(y; f(x), σ²(x)/W²) · N(y; 0.5, 0.3²)`` over θ = (y, x) (the last factor an
+    "image" term on y), f and σ² both changing with x, and its moments by quadrature; ``phi_density()``
+    is the same in φ = [δ, x], y = f(x) + σ(x)/W δ, as :func:`pose_mcmc.delta_density` builds it."""
 
     dim = 2
-    params = ParameterLayout([("y", 1), ("x", 1)])
-    prior = _CurvedPrior()
+    W = 2.0
 
-    def to_theta(self, phi):
-        f, v = self.prior.predict(phi[..., 1:])
-        return np.stack([f[..., 0] + np.sqrt(v) / 2.0 * phi[..., 0], phi[..., 1]], axis=-1)
+    @staticmethod
+    def predict(x):
+        return np.sin(2 * x), 0.05 + x ** 2
 
-    def logp_batch(self, phis):
-        phis = np.atleast_2d(phis)
-        y = self.to_theta(phis)[:, 0]
-        return -0.5 * (phis[:, 0] ** 2 + phis[:, 1] ** 2) - 0.5 * ((y - 0.5) / 0.3) ** 2
+    def logp_batch(self, thetas):
+        y, x = np.atleast_2d(thetas).T
+        f, v = self.predict(x)
+        return -0.5 * x ** 2 - 0.5 * self.W ** 2 * (y - f) ** 2 / v - 0.5 * np.log(v) - 0.5 * ((y - 0.5) / 0.3) ** 2
 
-    def logp(self, phi):
-        return float(self.logp_batch(phi)[0])
+    def logp(self, theta):
+        return float(self.logp_batch(theta)[0])
+
+    def phi_density(self):
+        from sgprob.logdensity import Reparametrized
+
+        def forward(phi):
+            f, v = self.predict(phi[..., 1])
+            return np.stack([f + np.sqrt(v) / self.W * phi[..., 0], phi[..., 1]], axis=-1)
+
+        def inverse(theta):
+            f, v = self.predict(theta[..., 1])
+            return np.stack([self.W * (theta[..., 0] - f) / np.sqrt(v), theta[..., 1]], axis=-1)
+
+        return Reparametrized(self, forward, inverse, lambda phi: np.log(np.sqrt(self.predict(phi[..., 1])[1]) / self.W))
 
     def moments(self):
         y, x = np.meshgrid(np.linspace(-3, 3, 1201), np.linspace(-5, 5, 2001), indexing="ij")
-        f, v = self.prior.predict(x[..., None])
-        log = -0.5 * x ** 2 - 0.5 * 4 * (y - f[..., 0]) ** 2 / v - 0.5 * np.log(v) - 0.5 * ((y - 0.5) / 0.3) ** 2
-        w = np.exp(log - log.max()).ravel()
         pts = np.stack([y.ravel(), x.ravel()], axis=1)
+        log = self.logp_batch(pts)
+        w = np.exp(log - log.max())
         mean = w @ pts / w.sum()
         return mean, ((pts - mean).T * w) @ (pts - mean) / w.sum()
 
@@ -195,21 +196,21 @@ def test_latent_prior_moves_ratio_and_invariance():
 
     independent = GaussianLogDensity(np.zeros(4), np.diag([0.3, 2.0, 1.0, 1.0]))
     identity = Reparametrized.affine(independent, np.zeros(4), np.ones(4))
-    layout = ParameterLayout([("y", 2), ("x", 2)])
     state = mcmc.init(identity, np.zeros(4), scale=1.0, n_walkers=8, rng=0)
-    _, chain, _ = mcmc.step(state, identity, 50, moves=[pm.LatentPriorMove(identity, layout)])
+    _, chain, _ = mcmc.step(state, identity, 50, moves=[pm.LatentPriorMove(identity, slice(2, 4))])
     assert np.all(np.diff(chain[:, :, 2:], axis=0) != 0) and np.all(np.diff(chain[:, :, :2], axis=0) == 0)
 
-    target = _CurvedPosterior()
+    target = _CurvedTarget()
     mean, cov = target.moments()
-    white = Reparametrized.affine(target, np.array([0.1, 0.2]), np.array([[0.9, 0.1], [0.0, 1.2]]))
+    phi_density = target.phi_density()
+    white = Reparametrized.affine(phi_density, np.array([0.1, 0.2]), np.array([[0.9, 0.1], [0.0, 1.2]]))
     for keep_pose in (False, True):
-        move = pm.LatentPriorMove(white, target.params, target.prior if keep_pose else None)
+        move = pm.LatentPriorMove(white, slice(1, 2), phi_density if keep_pose else None)
         state = mcmc.init(white, np.zeros(2), scale=0.5, n_walkers=8, rng=3)
         res = mcmc.run(state, white, min_steps=2000, max_steps=40000,
                        moves=[(move, 0.5), (emcee.moves.GaussianMove(0.5), 0.5)])
         assert res.converged
-        draws = target.to_theta(white.to_theta(res.samples))
+        draws = phi_density.to_theta(white.to_theta(res.samples))
         se = np.sqrt(np.diag(cov) / res.ess.min())
         assert np.all(np.abs(draws.mean(0) - mean) < 5 * se), (keep_pose, draws.mean(0), mean)
         np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.1 * np.abs(cov).max())

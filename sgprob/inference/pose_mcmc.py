@@ -44,6 +44,7 @@ from dataclasses import dataclass, field, replace
 import emcee
 import numpy as np
 from scipy.optimize import minimize
+from scipy.special import logsumexp
 
 from sgprob.blas import single_blas_thread
 from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
@@ -208,16 +209,12 @@ class TrainingLatentPrior:
         return -0.5 * np.sum(d * d, axis=-1) / self.bandwidth ** 2, d
 
     def logp_batch(self, thetas) -> np.ndarray:
-        from scipy.special import logsumexp
-
         return logsumexp(self._log_kernels(as_thetas(thetas, self.dim)[:, self._sl])[0], axis=1)
 
     def logp(self, theta) -> float:
         return float(self.logp_batch(as_theta(theta, self.dim)[None])[0])
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
-        from scipy.special import logsumexp
-
         theta = as_theta(theta, self.dim)
         log_k, d = self._log_kernels(theta[None, self._sl])
         value = float(logsumexp(log_k[0]))
@@ -359,14 +356,15 @@ class LatentPriorMove(emcee.moves.MHMove):
     Two variants, for the two ends of the funnel between x and the pose (``σ(x)`` sets how far y may
     stray from f(x)):
 
-    - ``prior=None``: G and δ are kept (φ = [G, δ, x]); as x is ``N(0, I)`` a priori in φ, the ratio
+    - ``delta=None``: G and δ are kept (φ = [G, δ, x]); as x is ``N(0, I)`` a priori in φ, the ratio
       is the image and dynamics terms only, ``p(I | x', ·) / p(I | x, ·)`` - the move that jumps
       between latent modes whose poses f(x) both fit the image;
-    - ``prior`` given: G and y are kept (x' changes δ to ``W(y − f(x'))/σ(x')``); the image term is
-      unchanged and the ratio is the pose prior's, ``N(y; f(x'), σ²(x')/W²) / N(y; f(x), σ²(x)/W²)``
-      - the move that lets x wander where σ(x) is large and the pose is pinned by the image rather
-      than by the prior. It is a move on θ, so the ratio of the φ-density carries the Jacobian
-      ``|dθ/dφ| = ∏ σ(x)/W_i`` of both points.
+    - ``delta`` given (the φ-density of :func:`delta_density`): G and y are kept (x' changes δ to
+      ``W(y − f(x'))/σ(x')``, by ``delta``'s own maps θ ↔ φ); the image term is unchanged and the ratio
+      is the pose prior's, ``N(y; f(x'), σ²(x')/W²) / N(y; f(x), σ²(x)/W²)`` - the move that lets x
+      wander where σ(x) is large and the pose is pinned by the image rather than by the prior. It is a
+      move on θ, so the ratio of the φ-density carries ``delta``'s log-Jacobian ``log|dθ/dφ|`` at both
+      points.
 
     The posterior over x is often multi-modal (parts of the swing project alike onto 7 keypoints) and,
     away from the training latents, broad and curved; moves built on one Gaussian fit (the independence
@@ -374,28 +372,29 @@ class LatentPriorMove(emcee.moves.MHMove):
     exact (the density is evaluated, not assumed).
 
     ``coordinates``: the whitening (u -> φ, a :class:`~sgprob.logdensity.Reparametrized`) the walkers
-    live in; ``params``: the layout of φ (blocks "y" = δ and "x").
+    live in; ``block``: the slice of x in φ.
     """
 
-    def __init__(self, coordinates: Reparametrized, params: ParameterLayout, prior=None):
+    def __init__(self, coordinates: Reparametrized, block: slice, delta: Reparametrized | None = None):
         self.coordinates = coordinates
-        self._x, self._y = params.slices["x"], params.slices["y"]
-        self.prior = prior
+        self.block = block
+        self.delta = delta
         super().__init__(self._propose)
 
     def _propose(self, coords, random):
         phi = self.coordinates.to_theta(coords)
-        old = phi[:, self._x].copy()
+        old = phi[:, self.block].copy()
         new = random.standard_normal(old.shape)
-        phi[:, self._x] = new
         # log q(x) − log q(x') for the independent N(0, I) proposal.
         factors = 0.5 * (np.sum(new * new, axis=1) - np.sum(old * old, axis=1))
-        if self.prior is not None:
-            f_old, v_old = self.prior.predict(old)
-            f_new, v_new = self.prior.predict(new)
-            y = f_old + (np.sqrt(v_old)[:, None] / self.prior.W) * phi[:, self._y]
-            phi[:, self._y] = self.prior.W * (y - f_new) / np.sqrt(v_new)[:, None]
-            factors += 0.5 * self.prior.pose_dim * (np.log(v_old) - np.log(v_new))
+        if self.delta is None:
+            phi[:, self.block] = new
+        else:
+            theta = self.delta.to_theta(phi)
+            theta[:, self.block] = new
+            moved = self.delta.to_u(theta)
+            factors += self.delta.log_abs_det_jac(phi) - self.delta.log_abs_det_jac(moved)
+            phi = moved
         return self.coordinates.to_u(phi), factors
 
 
@@ -476,7 +475,8 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     def latent_move(coordinates):
         if prior is None:
             return ()
-        return LatentPriorMove(coordinates, params), LatentPriorMove(coordinates, params, prior)
+        x = params.slices["x"]
+        return LatentPriorMove(coordinates, x), LatentPriorMove(coordinates, x, base)
 
     state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.pilot_walkers,
                       rng=rng)
