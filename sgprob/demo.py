@@ -46,7 +46,7 @@ class DemoSettings:
             return cls(test_stop=402, sampled_frames=6, particles=1000)
         from sgprob.inference.pose_mcmc import McmcConfig
 
-        short_chains = McmcConfig(min_steps=60, max_steps=120, check_every=30, pilot_steps=20, n_store=50)
+        short_chains = McmcConfig(min_steps=60, max_steps=120, check_every=30, n_store=50)
         return cls(test_stop=TEST_START + 4 * 6, sampled_frames=3, particles=200, mcmc_config=short_chains)
 
 

@@ -146,6 +146,19 @@ def test_init_redraws_walkers_outside_the_support_and_validates():
         mcmc.run(st, correlated_gaussian(2, seed=0))
 
 
+def test_init_at_starts_walkers_where_given_and_validates():
+    coords = np.array([[0.5, 0.0], [1.0, 2.0], [0.1, -1.0]])
+    st = mcmc.init_at(_HalfLine(), coords, rng=0)
+    np.testing.assert_array_equal(st.coords, coords)
+    np.testing.assert_allclose(st.log_prob, _HalfLine().logp_batch(coords))
+    with pytest.raises(InputError, match="not finite at 1 of the 3"):
+        mcmc.init_at(_HalfLine(), coords * [[1, 1], [-1, 1], [1, 1]])
+    with pytest.raises(InputError, match="shape"):
+        mcmc.init_at(_HalfLine(), coords[:, :1])
+    with pytest.raises(InputError, match="shape"):
+        mcmc.init_at(_HalfLine(), coords[:1])
+
+
 def test_to_inference_data(gauss6_result):
     az = pytest.importorskip("arviz")
     _, res = gauss6_result

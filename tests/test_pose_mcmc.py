@@ -128,6 +128,92 @@ def test_independence_move_density_and_block_evaluation():
         pm.StudentIndependenceMove(block_steps=0)
 
 
+def test_mixture_proposal_density_and_draws():
+    """ln q of a two-component t mixture equals scipy's mixture density up to one constant, and the
+    draws have the mixture's mean and covariance."""
+    from scipy.special import logsumexp
+    from scipy.stats import multivariate_t
+
+    rng = np.random.default_rng(7)
+    df, scale = 6.0, 1.3
+    B2 = np.array([[0.5, 0.2, 0.0], [0.0, 0.8, 0.1], [0.0, 0.0, 0.4]])
+    components = [(np.zeros(3), np.eye(3), 0.0), (np.array([3.0, -1.0, 2.0]), B2, np.log(3.0))]
+    move = pm.StudentIndependenceMove(df, scale, components=components)
+    pis = np.array([0.25, 0.75])
+    u = rng.standard_normal((50, 3)) * 2
+    want = logsumexp([np.log(pi) + multivariate_t(a, scale ** 2 * b @ b.T, df=df).logpdf(u)
+                      for pi, (a, b, _) in zip(pis, components)], axis=0)
+    diff = move._log_q(u) - want
+    np.testing.assert_allclose(diff, diff[0], atol=1e-10)
+    draws = move.draw(rng, 200_000, 3)
+    means = np.array([a for a, _, _ in components])
+    covs = [df / (df - 2) * scale ** 2 * b @ b.T for _, b, _ in components]
+    mean = pis @ means
+    cov = sum(pi * (c + np.outer(m, m)) for pi, c, m in zip(pis, covs, means)) - np.outer(mean, mean)
+    np.testing.assert_allclose(draws.mean(0), mean, atol=0.02)
+    np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.05)
+    with pytest.raises(InputError):
+        pm.StudentIndependenceMove(components=[(np.zeros(3), np.zeros((3, 3)), 0.0)])
+    with pytest.raises(InputError):
+        pm.StudentIndependenceMove(components=[])
+    with pytest.raises(InputError):
+        move._log_q(np.zeros((2, 4)))
+
+
+class _TwoModes:
+    """A mixture of two Gaussians in 4-D, weights 0.3 / 0.7, modes 4-6 standard deviations apart: a
+    t proposal on the minor mode puts a few per cent of its draws in the major mode's basin."""
+
+    dim = 4
+    weights = np.array([0.3, 0.7])
+    means = np.array([[0.0, 0.0, 0.0, 0.0], [3.6, 0.5, -1.0, 0.0]])
+    sds = np.array([[1.0, 0.5, 0.7, 1.2], [0.6, 0.6, 1.0, 0.8]])
+
+    def logp_batch(self, thetas):
+        t = np.atleast_2d(thetas)
+        z = (t[:, None, :] - self.means) / self.sds
+        from scipy.special import logsumexp
+        return logsumexp(np.log(self.weights) - np.log(self.sds).sum(1) - 0.5 * np.sum(z * z, axis=-1), axis=1)
+
+    def logp(self, theta):
+        return float(self.logp_batch(theta)[0])
+
+    def logp_and_grad(self, theta):
+        theta = np.asarray(theta, dtype=float)
+        h = 1e-6
+        g = np.array([(self.logp(theta + h * e) - self.logp(theta - h * e)) / (2 * h) for e in np.eye(4)])
+        return self.logp(theta), g
+
+
+def test_mixture_proposal_finds_the_second_mode_and_samples_both():
+    """Started at the minor mode, :func:`mixture_proposal` adds a component at the other one, with the
+    Laplace-evidence weight, and sampling with it recovers the mode weights (0.3 / 0.7) and the major
+    mode's mean."""
+    target = _TwoModes()
+    fs = pm.sample_frame(target, target.means[0] + 0.2, config=pm.McmcConfig(n_walkers=16), rng=3)
+    in_major = np.mean(fs.theta[:, 0] > 1.8)
+    se = np.sqrt(0.21 / np.min(fs.ess))
+    assert abs(in_major - 0.7) < 5 * se
+    np.testing.assert_allclose(fs.theta[fs.theta[:, 0] > 1.8].mean(0), target.means[1], atol=0.15)
+
+    from sgprob.logdensity import Reparametrized
+
+    center = target.means[0]
+    _, scale = pm.laplace(target, center)
+    white = Reparametrized.affine(target, center, scale)
+
+    def refine(phi):
+        from scipy.optimize import minimize
+        return minimize(lambda t: -target.logp(t), phi, method="BFGS").x
+
+    components, u, log_w = pm.mixture_proposal(target, white, scale, pm.McmcConfig(), np.random.default_rng(0),
+                                               refine)
+    assert len(components) == 2 and np.all(np.isfinite(log_w)) and u.shape == (1024, 4)
+    np.testing.assert_allclose(white.to_theta(components[1][0]), target.means[1], atol=1e-3)
+    # Laplace evidence of each mode ≈ its weight (the modes are Gaussian and barely overlap).
+    np.testing.assert_allclose(components[1][2] - components[0][2], np.log(0.7 / 0.3), atol=0.02)
+
+
 @pytest.mark.parametrize("moves", ["independence", "mixture"])
 def test_independence_move_samples_a_gaussian(moves):
     """The move alone (proposal twice as wide as the target, heavy-tailed) and mixed with the

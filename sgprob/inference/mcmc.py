@@ -49,6 +49,7 @@ __all__ = [
     "SamplingResult",
     "default_moves",
     "init",
+    "init_at",
     "integrated_time",
     "map_frames",
     "run",
@@ -245,6 +246,19 @@ def init(
         raise InputError(f"logp is not finite around center for {int((~np.isfinite(log_prob)).sum())} of "
                          f"{w} walkers after {max_tries} tries; is center inside the support?")
     return EnsembleState(coords, log_prob, _seed_random_state(rng))
+
+
+def init_at(density: LogDensity, coords, rng=None) -> EnsembleState:
+    """Walkers at given positions ``coords (W, n)`` (e.g. approximate posterior draws); their log
+    densities must be finite. ``rng`` seeds emcee's own RandomState."""
+    n = _check_density(density)
+    coords = np.array(coords, dtype=float)
+    if coords.ndim != 2 or coords.shape[1] != n or coords.shape[0] < 2:
+        raise InputError(f"coords must have shape (walkers >= 2, {n}), got {coords.shape}")
+    log_prob = np.asarray(density.logp_batch(coords), dtype=float)
+    if not np.all(np.isfinite(log_prob)):
+        raise InputError(f"logp is not finite at {int((~np.isfinite(log_prob)).sum())} of the {len(coords)} walkers")
+    return EnsembleState(coords, log_prob, _seed_random_state(np.random.default_rng(rng)))
 
 
 def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> emcee.EnsembleSampler:

@@ -12,10 +12,10 @@ default, on a Gaussian over the previous frames' states propagated from their dr
                        "gaussian": in order, each frame's draws updating the next one's prediction):
         φ-density: θ = [G, y, x] -> φ = [G, δ, x], y = f(x) + σ(x)/W ⊙ δ, with log|det dθ/dφ|
         mode in φ (L-BFGS from θ̂_t), Laplace approximation there: φ = φ̂ + L u, u ≈ N(0, I)
-        pilot: a large emcee ensemble in u (DEMove + an independence move from a Student-t on u + latent
-            moves that redraw x from its prior), whose second half refits the whitening; then a few of its
-            walkers run on (independence move with block-evaluated proposals + latent moves + a Gaussian
-            random walk; vectorize=True)
+        proposal: a Student-t on u, plus a t at each further mode that importance draws point to
+            (mixture_proposal); walkers started from an importance resample of its draws
+        emcee run of 16 walkers: independence move from that mixture with block-evaluated proposals
+            (+ opt-in latent moves) + a Gaussian random walk; vectorize=True
         run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
         outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
 
@@ -25,8 +25,8 @@ exactly ``−|δ|²/2 − |x|²/2`` (its ``(D/2) ln σ²(x)`` term cancels again
 ``log|det dθ/dφ| = D ln σ(x) − Σ ln W``), so the funnel is gone and only the image and the dynamics bend
 the posterior. emcee's moves are affine invariant, so the further linear whitening by the Laplace
 approximation does not change their efficiency; it is what makes the fixed independence proposal
-(a multivariate t on u) a good one, and that move is what brings τ down from hundreds of steps (DEMove alone
-in 68 dimensions) to a few.
+(a multivariate t on u, or a mixture of them) a good one, and that move is what brings τ down from hundreds of
+steps (DEMove alone in 68 dimensions) to a few.
 
 The pose prior is used with ``variance_weight = 1`` (eq. 5, the density of the generative model) by
 default; the MAP tracker maximises a tempered objective (``MapConfig.variance_weight = 0.5``) whose mode
@@ -82,22 +82,20 @@ class McmcConfig:
         given them, spread over processes by ``n_jobs``), whose intervals under-cover on whole sequences
         because a track error is taken as certain (``docs/uncertainty.md``).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
-    pilot_walkers: ensemble size of the pilot (default ``2·dim + 2``, enough for DEMove and for the
-        covariance estimate of the refitted proposal).
-    n_walkers: walkers kept for the sampling run (the first of the pilot's; None: all). With fewer
-        than ``2·dim`` the local move is a Gaussian random walk instead of DEMove (:func:`_moves`).
-    init_scale: radius of the initial ball of walkers around the mode, in Laplace-whitened units.
-    independence_weight: probability of the Student-t independence move at a step.
+    n_walkers: walkers of the ensemble (a run's cost is linear in walkers, its length - 50 τ - is not).
+        With fewer than ``2·dim`` the local move is a Gaussian random walk instead of DEMove (:func:`_moves`).
+    independence_weight: probability of the Student-t (mixture) independence move at a step.
     latent_weight: probability of a :class:`LatentPriorMove` (with a prior only; its two variants,
         δ kept and y kept, share it); the local move takes the remaining probability. Off by default:
         in tracking it lengthened the chains 1.3-1.6x for no change of coverage, and it only partly
         repairs the isotropic-latent calibration (``docs/uncertainty.md``); 0.1 (with
         ``independence_weight = 0.8``) is the setting measured there.
-    proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal.
+    proposal_df, proposal_scale: degrees of freedom and scale (in whitened units) of that proposal's t's.
+    proposal_components, proposal_draws, mode_separation: at most this many t's in the proposal, this
+        many importance draws per round of :func:`mixture_proposal`, and the distance (whitened units)
+        below which a mode found counts as one already there.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
-    pilot_steps: steps of an adaptive burn-in after which the proposal is refitted to the ensemble's mean
-        and covariance (then fixed; the pilot is discarded). 0: the Laplace fit is kept.
     refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
     hessian_step: finite-difference step of the Laplace Hessian (in φ units).
     n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
@@ -110,13 +108,14 @@ class McmcConfig:
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
     history: str = "gaussian"
     variance_weight: float = 1.0
-    pilot_walkers: int | None = None
-    n_walkers: int | None = 16
-    init_scale: float = 0.1
+    n_walkers: int = 16
     independence_weight: float = 0.9
     latent_weight: float = 0.0
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
+    proposal_components: int = 4
+    proposal_draws: int = 1024
+    mode_separation: float = 1.0
     block_steps: int = 64
     min_steps: int = 200
     max_steps: int = 5000
@@ -124,23 +123,22 @@ class McmcConfig:
     tau_factor: float = 50.0
     tau_rtol: float = 0.1
     refine_iters: int = 50
-    pilot_steps: int = 300
     hessian_step: float = 1e-4
     n_store: int = 200
     n_summary: int = 2000
     no_prior_pose_sd: float = 3.0
 
     def __post_init__(self):
-        if self.n_walkers is not None and int(self.n_walkers) < 2:
+        if int(self.n_walkers) < 2:
             raise InputError(f"n_walkers must be >= 2, got {self.n_walkers}")
+        if int(self.proposal_components) < 1 or int(self.proposal_draws) < 1:
+            raise InputError("proposal_components and proposal_draws must be >= 1, got "
+                             f"{self.proposal_components} and {self.proposal_draws}")
         if self.history not in ("map", "gaussian"):
             raise InputError(f"history must be 'map' or 'gaussian', got {self.history!r}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
             raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
                              f"{self.independence_weight} and {self.latent_weight}")
-        if (self.n_walkers is not None and self.pilot_walkers is not None
-                and int(self.n_walkers) > int(self.pilot_walkers)):
-            raise InputError(f"n_walkers ({self.n_walkers}) cannot exceed pilot_walkers ({self.pilot_walkers})")
 
 
 # ---------------------------------------------------------------------------------------- densities
@@ -296,12 +294,14 @@ def laplace(density, center, step: float = 1e-4) -> tuple[np.ndarray, np.ndarray
 
 
 class StudentIndependenceMove(emcee.moves.Move):
-    """Independence Metropolis-Hastings move: every walker proposes a fresh draw from a multivariate t.
+    """Independence Metropolis-Hastings move: every walker proposes a fresh draw from a fixed t mixture.
 
-    ``q(u) ∝ (1 + |u|²/(ν c²))^{−(ν+n)/2}`` on the Laplace-whitened coordinates, centred on the mode, with
-    ``ν = df`` and ``c = scale``. The acceptance ratio carries ``ln q(u) − ln q(u')``, so the move leaves
-    any target invariant; it is efficient where the target is close to its Laplace approximation, and the
-    t tails keep it safe where the target is wider.
+    ``q(u) = Σ_c π_c t_ν(u; a_c, c² B_c B_cᵀ)`` on the Laplace-whitened coordinates, a mixture of
+    multivariate t's with ``ν = df`` and ``c = scale``; ``components``: ``[(a_c (n,), B_c (n, n), ln π_c),
+    ...]`` (unnormalised weights), default one component ``(0, I, 0)`` - the t centred on the mode,
+    ``q(u) ∝ (1 + |u|²/(ν c²))^{−(ν+n)/2}``. The acceptance ratio carries ``ln q(u) − ln q(u')``, so the
+    move leaves any target invariant; it is efficient where the mixture is close to the target, and the
+    t tails keep it safe where the target is wider. :func:`mixture_proposal` builds the components.
 
     The proposals do not depend on the walkers' positions, so the move draws them for ``block_steps``
     steps at once and evaluates their log density in one batched call (emcee's ``compute_log_prob``,
@@ -311,7 +311,7 @@ class StudentIndependenceMove(emcee.moves.Move):
     Proposals left over when the run stops are discarded. Draws come from emcee's RandomState.
     """
 
-    def __init__(self, df: float = 8.0, scale: float = 1.1, block_steps: int = 64):
+    def __init__(self, df: float = 8.0, scale: float = 1.1, block_steps: int = 64, components=None):
         if not (df > 0 and scale > 0):
             raise InputError(f"df and scale must be positive, got {df}, {scale}")
         if int(block_steps) < 1:
@@ -319,19 +319,27 @@ class StudentIndependenceMove(emcee.moves.Move):
         self.df = float(df)
         self.scale = float(scale)
         self.block_steps = int(block_steps)
+        self.components = None if components is None else _Mixture(components)
         self._owner = None        # the sampler's compute_log_prob the buffered values belong to
         self._buffer = ()
         self._next = 0
 
+    def _mixture(self, n: int) -> _Mixture:
+        if self.components is None:
+            self.components = _Mixture([(np.zeros(n), np.eye(n), 0.0)])
+        if self.components.dim != n:
+            raise InputError(f"the proposal's components have dimension {self.components.dim}, the walkers {n}")
+        return self.components
+
     def _log_q(self, u):
-        n = u.shape[-1]
-        return -0.5 * (self.df + n) * np.log1p(np.sum(u * u, axis=-1) / (self.df * self.scale ** 2))
+        return self._mixture(u.shape[-1]).log_density(u, self.df, self.scale)
+
+    def draw(self, random, k: int, n: int) -> np.ndarray:
+        """``(k, n)`` proposals, from ``random`` (a numpy RandomState or Generator)."""
+        return self._mixture(n).draw(random, k, self.df, self.scale)
 
     def _refill(self, model, n_walkers: int, n: int) -> None:
-        k = self.block_steps * n_walkers
-        z = model.random.standard_normal((k, n))
-        w = model.random.chisquare(self.df, size=k)
-        proposals = self.scale * z / np.sqrt(w / self.df)[:, None]
+        proposals = self.draw(model.random, self.block_steps * n_walkers, n)
         log_prob, _ = model.compute_log_prob_fn(proposals)
         shape = (self.block_steps, n_walkers)
         self._buffer = (proposals.reshape(*shape, n), np.asarray(log_prob).reshape(shape),
@@ -348,6 +356,50 @@ class StudentIndependenceMove(emcee.moves.Move):
         log_ratio = log_prob - state.log_prob + self._log_q(state.coords) - log_q
         accepted = np.log(model.random.rand(n_walkers)) < log_ratio
         return self.update(state, emcee.State(u.copy(), log_prob=log_prob.copy()), accepted), accepted
+
+
+class _Mixture:
+    """The components ``(a_c, B_c, ln π_c)`` of a t mixture, with their inverses and log-determinants."""
+
+    def __init__(self, components):
+        try:
+            self.centers = np.array([np.asarray(a, dtype=float) for a, _, _ in components])
+            self.scales = np.array([np.asarray(b, dtype=float) for _, b, _ in components])
+            log_w = np.array([float(w) for _, _, w in components])
+        except (TypeError, ValueError):
+            raise InputError("components must be a list of (center (n,), scale (n, n), log_weight)") from None
+        C, n = self.centers.shape if self.centers.ndim == 2 else (0, 0)
+        if C == 0 or self.scales.shape != (C, n, n) or not np.all(np.isfinite(log_w)):
+            raise InputError("components must be a non-empty list of (center (n,), scale (n, n), finite log_weight)")
+        signs, self.logdets = np.linalg.slogdet(self.scales)
+        if np.any(signs == 0) or not np.all(np.isfinite(self.logdets)):
+            raise InputError("every component's scale must be invertible")
+        self.inverses = np.linalg.inv(self.scales)
+        self.log_weights = log_w - logsumexp(log_w)
+        self.dim = n
+        self.standard = C == 1 and not np.any(self.centers) and np.array_equal(self.scales[0], np.eye(n))
+
+    def log_density(self, u, df: float, scale: float) -> np.ndarray:
+        """``ln q(u)`` up to the constant all components share, for ``u (..., n)``."""
+        flat = np.asarray(u, dtype=float).reshape(-1, self.dim)
+        terms = np.empty((len(self.centers), len(flat)))
+        for c, (a, inv) in enumerate(zip(self.centers, self.inverses)):
+            z = (flat - a) @ inv.T
+            terms[c] = -0.5 * (df + self.dim) * np.log1p(np.sum(z * z, axis=1) / (df * scale ** 2))
+        terms += (self.log_weights - self.logdets)[:, None]
+        return (terms[0] if len(terms) == 1 else logsumexp(terms, axis=0)).reshape(np.shape(u)[:-1])
+
+    def draw(self, random, k: int, df: float, scale: float) -> np.ndarray:
+        z = random.standard_normal((k, self.dim))
+        z *= scale / np.sqrt(random.chisquare(df, size=k) / df)[:, None]
+        if self.standard:
+            return z
+        which = random.choice(len(self.centers), size=k, p=np.exp(self.log_weights))
+        out = np.empty_like(z)
+        for c, (a, b) in enumerate(zip(self.centers, self.scales)):
+            pick = which == c
+            out[pick] = a + z[pick] @ b.T
+        return out
 
 
 class LatentPriorMove(emcee.moves.MHMove):
@@ -423,7 +475,7 @@ class FrameSamples:
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
 
 
-def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = ()) -> list:
+def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = (), components=None) -> list:
     """emcee moves: the independence move at weight ``independence_weight``, the ``latent`` moves
     (:class:`LatentPriorMove`, with a prior) sharing ``latent_weight``, and a local move with the rest.
 
@@ -432,8 +484,9 @@ def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = ()) -> 
     scaling for a whitened target, ``N(0, 2.38²/dim · I)``. The local move keeps the chain moving where
     the target is much denser than the fixed proposal (an independence sampler alone sticks there).
     Fresh instances: the independence move's buffered proposals belong to one density.
+    ``components``: the independence move's mixture (default the t on the whitening).
     """
-    moves = [(StudentIndependenceMove(config.proposal_df, config.proposal_scale, config.block_steps),
+    moves = [(StudentIndependenceMove(config.proposal_df, config.proposal_scale, config.block_steps, components),
               config.independence_weight)]
     if latent and config.latent_weight > 0:
         moves += [(move, config.latent_weight / len(latent)) for move in latent]
@@ -444,19 +497,58 @@ def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = ()) -> 
     return moves
 
 
+def mixture_proposal(base, white: Reparametrized, scale, config: McmcConfig, rng, refine=None):
+    """The independence proposal of :func:`sample_frame`: the Laplace t plus a t at further modes.
+
+    ``base``: the density sampled (over φ); ``white``: its Laplace whitening ``φ = φ̂ + L u``
+    (``Reparametrized.affine(base, φ̂, L)``, ``scale`` = L);
+    ``refine(φ) -> φ``: a local mode search (default: none, so no component is added). Rounds of
+    ``config.proposal_draws`` draws from the current mixture, weighed by target / proposal: the draw of
+    highest weight lies where the proposal most under-covers the posterior - walkers that reach such a
+    place stick there, since the independence move rarely proposes it - so the mode the search reaches
+    from it becomes a new component (its own Laplace fit, and the Laplace evidence ``p(φ_c) |L_c|`` as
+    its weight), unless it lies within ``config.mode_separation`` whitened units of an existing centre.
+    At most ``config.proposal_components`` components. Returns ``(move components, u (K, n), log
+    importance weights (K,))`` of the last round, whose importance resampling starts the walkers.
+    """
+    n = white.dim
+    L0 = np.asarray(scale, dtype=float)
+    components = [(np.zeros(n), np.eye(n), 0.0)]
+    log_evidence0 = float(base.logp(white.to_theta(np.zeros(n))))
+    while True:
+        move = StudentIndependenceMove(config.proposal_df, config.proposal_scale, components=components)
+        u = move.draw(rng, int(config.proposal_draws), n)
+        log_p = white.logp_batch(u)
+        log_w = np.where(np.isfinite(log_p), log_p - move._log_q(u), -np.inf)
+        if refine is None or len(components) >= config.proposal_components or not np.any(np.isfinite(log_w)):
+            return components, u, log_w
+        phi = refine(white.to_theta(u[int(np.argmax(log_w))]))
+        center = white.to_u(phi)
+        separation = min(np.linalg.norm(np.linalg.solve(b, center - a)) for a, b, _ in components)
+        if separation < config.mode_separation:
+            return components, u, log_w
+        try:
+            _, local = laplace(base, phi, config.hessian_step)
+        except InputError:
+            return components, u, log_w
+        log_det_ratio = np.linalg.slogdet(local)[1] - np.linalg.slogdet(L0)[1]
+        components.append((center, np.linalg.solve(L0, local), base.logp(phi) - log_evidence0 + log_det_ratio))
+
+
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
                  config: McmcConfig | None = None, rng=None, keep_result: bool = False) -> FrameSamples:
     """Sample one frame's posterior (a LogDensity over θ) starting from ``theta_start (dim,)``.
 
     With a ``prior`` (and its ``params``) the sampler works in φ = [G, δ, x] (:func:`delta_density`),
-    otherwise in θ; in both cases whitened by the Laplace approximation at the mode. ``keep_result``
-    keeps the :class:`mcmc.SamplingResult` (in the whitened coordinates) for ArviZ export.
+    otherwise in θ; in both cases whitened by the Laplace approximation at the mode. The independence
+    proposal is :func:`mixture_proposal`'s, the walkers start from an importance resample of its last
+    round of draws. ``keep_result`` keeps the :class:`mcmc.SamplingResult` (in the whitened coordinates)
+    for ArviZ export.
     """
     config = config or McmcConfig()
     rng = np.random.default_rng(rng)
     started = time.perf_counter()
     base = delta_density(posterior, prior, params) if prior is not None else posterior
-    phi0 = base.to_u(theta_start) if prior is not None else as_theta(theta_start, posterior.dim)
 
     def objective(u):
         value, grad = base.logp_and_grad(u)
@@ -464,45 +556,29 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
             return 1e300, np.zeros_like(u)
         return -value, -grad
 
-    if config.refine_iters > 0:
-        res = minimize(objective, phi0, jac=True, method="L-BFGS-B",
+    def refine(phi):
+        if config.refine_iters <= 0:
+            return phi
+        res = minimize(objective, phi, jac=True, method="L-BFGS-B",
                        options={"maxiter": config.refine_iters, "gtol": 1e-8})
-        if np.isfinite(res.fun) and res.fun < -base.logp(phi0) + 1e-9:
-            phi0 = res.x
+        return res.x if np.isfinite(res.fun) and res.fun < -base.logp(phi) + 1e-9 else phi
+
+    phi0 = refine(base.to_u(theta_start) if prior is not None else as_theta(theta_start, posterior.dim))
     _, scale = laplace(base, phi0, config.hessian_step)
     white = Reparametrized.affine(base, phi0, scale)
+    components, draws, log_w = mixture_proposal(base, white, scale, config, rng, refine)
+    if not np.any(np.isfinite(log_w)):
+        raise InputError("the log density is not finite at any of the proposal's draws around the mode")
+    weights = np.exp(log_w - logsumexp(log_w))
+    state = mcmc.init_at(white, draws[rng.choice(len(draws), size=config.n_walkers, p=weights)], rng)
 
-    def latent_move(coordinates):
-        if prior is None:
-            return ()
+    latent = ()
+    if prior is not None:
         x = params.slices["x"]
-        return LatentPriorMove(coordinates, x), LatentPriorMove(coordinates, x, base)
-
-    state = mcmc.init(white, np.zeros(white.dim), scale=config.init_scale, n_walkers=config.pilot_walkers,
-                      rng=rng)
-    if config.pilot_steps > 0:
-        # Burn-in that also adapts: the second half of a pilot run gives the posterior's mean and
-        # covariance, a better Gaussian fit than the Laplace approximation where the posterior is skewed
-        # (a latent far from the training data). The proposal is fixed after it, and the pilot discarded.
-        state, chain, _ = mcmc.step(state, white, config.pilot_steps,
-                                    moves=_moves(config, state.n_walkers, white.dim, latent_move(white)))
-        pts = chain[chain.shape[0] // 2:].reshape(-1, white.dim)
-        phis = white.to_theta(pts)
-        lam, vec = np.linalg.eigh(np.cov(phis.T))
-        refit = vec * np.sqrt(np.maximum(lam, 1e-12 * lam.max()))
-        phi_walkers = white.to_theta(state.coords)
-        white = Reparametrized.affine(base, phis.mean(axis=0), refit)
-        state = replace(state, coords=white.to_u(phi_walkers))
-    if config.n_walkers is not None:
-        if config.n_walkers > state.n_walkers:
-            raise InputError(f"n_walkers ({config.n_walkers}) exceeds the pilot's {state.n_walkers} walkers")
-        # The pilot's ensemble is large for a good covariance estimate; the run keeps the first walkers
-        # (exchangeable: any subset is as good): its cost is linear in walkers, its length (50 τ) is not.
-        state = replace(state, coords=state.coords[:config.n_walkers])
-    state = replace(state, log_prob=white.logp_batch(state.coords))
+        latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=_moves(config, state.n_walkers, white.dim, latent_move(white)))
+                      moves=_moves(config, state.n_walkers, white.dim, latent, components))
 
     def to_theta(u):
         phi = white.to_theta(u)
