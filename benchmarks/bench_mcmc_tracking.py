@@ -4,7 +4,7 @@ Parts (``--parts``, comma-separated):
 
 - ``cost``: for both histories (``McmcConfig.history``), golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
   from frames 82:402 (every 4th, 30 fps) with the paper's golf keypoints (``PAPER_KEYPOINTS["golf"]``: knees,
-  ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + pilot +
+  ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + mixture proposal +
   emcee run), steps, max τ, min ESS, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
   of every joint coordinate and their mean width.
 - ``jobs``: the same sequence (first ``--frames`` frames, ``history="map"``, whose frames are independent)

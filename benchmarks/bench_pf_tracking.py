@@ -79,7 +79,7 @@ def metrics_row(truth, result, wall_s: float) -> dict:
     return row
 
 
-def run(names, particle_counts, seeds, which, walk_frames, move_steps=(0,), log=print) -> list[dict]:
+def run(names, particle_counts, seeds, which, walk_frames, move_steps=(0,), lag=0, log=print) -> list[dict]:
     rows = []
     for name, bundle, obs, truth in scenarios(names, walk_frames):
         log(f"# {name}: {obs.uv.shape[0]} frames, {len(obs.keypoints)} keypoints")
@@ -94,11 +94,13 @@ def run(names, particle_counts, seeds, which, walk_frames, move_steps=(0,), log=
                     from sgprob.inference import pose_mcmc
 
                     history = "gaussian" if backend == "mcmc-gaussian" else "map"   # "mcmc": eq. 9 as printed
-                    result = pose_mcmc.track(bundle, obs, rng=seed, config=pose_mcmc.McmcConfig(history=history))
+                    config = pose_mcmc.McmcConfig(history=history, lag=lag if history == "gaussian" else 0)
+                    result = pose_mcmc.track(bundle, obs, rng=seed, config=config)
                 else:
                     result = pose_particle.track(bundle, obs, rng=seed, n_particles=n,
                                                  config=pose_particle.PFConfig(move_steps=moves))
-                row = {"scenario": name, "backend": backend, "particles": n, "move_steps": moves, "seed": seed,
+                row = {"scenario": name, "backend": backend + (f"-lag{lag}" if lag and backend == "mcmc-gaussian" else ""),
+                       "particles": n, "move_steps": moves, "seed": seed,
                        **metrics_row(truth, result, time.perf_counter() - started)}
                 rows.append(row)
                 log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}))
@@ -142,6 +144,7 @@ def main(argv=None) -> int:
                         help="comma-separated of map, mcmc (history = MAP estimates, eq. 9), mcmc-gaussian "
                              "(history = a Gaussian propagated from the draws), pf")
     parser.add_argument("--move-steps", default="0", help="comma-separated resample-move steps of the PF rows")
+    parser.add_argument("--lag", type=int, default=0, help="fixed-lag smoothing of the mcmc-gaussian rows (McmcConfig.lag)")
     parser.add_argument("--out", help="write the rows as JSON")
     args = parser.parse_args(argv)
     names = [s for s in args.scenarios.split(",") if s]
@@ -157,7 +160,7 @@ def main(argv=None) -> int:
     with threadpool_limits(limits=1):
         rows = run(names, [int(n) for n in args.particles.split(",") if n],
                    [int(s) for s in args.seeds.split(",") if s], which, args.walk_frames,
-                   [int(k) for k in args.move_steps.split(",") if k])
+                   [int(k) for k in args.move_steps.split(",") if k], args.lag)
     print(markdown(rows))
     if args.out:
         with open(args.out, "w") as fh:

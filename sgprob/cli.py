@@ -137,6 +137,14 @@ def cmd_track(args: argparse.Namespace) -> str:
             from sgprob.inference.map import MapConfig
 
             config = MapConfig(history=args.history)
+    if args.lag:
+        if args.backend != "mcmc":
+            raise InputError("--lag applies to --backend mcmc only")
+        from dataclasses import replace
+
+        from sgprob.inference.pose_mcmc import McmcConfig
+
+        config = replace(config or McmcConfig(), lag=args.lag)
     bundle = load_model(args.model)
     observations = read_observations(args.observations, skeleton=bundle.skeleton)
     result = track(
@@ -282,6 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what each frame's dynamics are conditioned on. mcmc: a Gaussian propagated from the "
                           "previous frames' draws (default) or their MAP estimates (map, eq. 9); map backend: "
                           "the previous estimates (map, default) or a Gaussian from their Laplace approximations")
+    trk.add_argument("--lag", type=int, default=0,
+                     help="mcmc with the Gaussian history: smooth each frame over the next LAG frames (0: filter)")
     trk.add_argument("--jobs", type=int, default=1,
                      help="worker processes (mcmc with --history map, whose frames are independent)")
     trk.add_argument("--seed", type=int, default=0)

@@ -432,6 +432,29 @@ def test_gaussian_history_track(bundle, observed):
         pm.McmcConfig(history="smoothed")
 
 
+def test_fixed_lag_smoothing_track(bundle, observed):
+    """With lag 2 the samplers are the same (same draws: the last frame's output is identical); earlier
+    frames are moved onto the smoothed moments of the history, which uses later images: narrower root
+    intervals, the state mean that of the history."""
+    obs, truth = observed
+    filtered = pm.track(bundle, obs, rng=3, config=FAST)
+    smoothed = pm.track(bundle, obs, rng=3, config=replace(FAST, lag=2))
+    np.testing.assert_array_equal(smoothed.joints3d[-1], filtered.joints3d[-1])
+    np.testing.assert_array_equal(smoothed.extras["n_steps"], filtered.extras["n_steps"])
+    assert not np.allclose(smoothed.joints3d[:-1], filtered.joints3d[:-1])
+    assert np.all(smoothed.joints3d_q05 <= smoothed.joints3d_q95)
+    root = {name: float(np.mean(r.joints3d_q95[:-1, 0] - r.joints3d_q05[:-1, 0])) for name, r in
+            (("filtered", filtered), ("smoothed", smoothed))}
+    assert root["smoothed"] < root["filtered"], root
+    err = {name: np.linalg.norm(r.joints3d - truth.joints3d, axis=-1).mean() * 1000 for name, r in
+           (("filtered", filtered), ("smoothed", smoothed))}
+    assert err["smoothed"] < 150, err
+    with pytest.raises(InputError):
+        pm.McmcConfig(history="map", lag=1)
+    with pytest.raises(InputError):
+        pm.McmcConfig(lag=-1)
+
+
 def test_arviz_export(frame):
     model, posterior, theta = frame
     fs = pm.sample_frame(posterior, theta, model.prior, model.params, FAST, rng=0, keep_result=True)
@@ -466,3 +489,9 @@ def test_cli_history_option(tmp_path, capsys):
     assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "laplace",
                  "--quiet", "--out", str(out)]) == 0
     assert load_result(out).backend == "map"
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--lag", "2",
+                 "--out", str(out)]) == 2
+    assert "--lag applies to --backend mcmc only" in capsys.readouterr().err
+    assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "mcmc", "--history", "map",
+                 "--lag", "2", "--out", str(out)]) == 2
+    assert "lag must be" in capsys.readouterr().err

@@ -51,7 +51,7 @@ from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
-from sgprob.inference.history import GaussianHistory
+from sgprob.inference.history import GaussianHistory, gaussian_transport
 from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
 
 __all__ = [
@@ -66,6 +66,7 @@ __all__ = [
     "calibration_quantities",
     "delta_density",
     "laplace",
+    "mixture_proposal",
     "sample_frame",
     "track",
 ]
@@ -81,6 +82,10 @@ class McmcConfig:
         frames sampled in sequence); ``"map"``: their MAP estimates, as printed in eq. 9 (frames independent
         given them, spread over processes by ``n_jobs``), whose intervals under-cover on whole sequences
         because a track error is taken as certain (``docs/uncertainty.md``).
+    lag: fixed-lag smoothing (``history="gaussian"`` only): each frame's reported posterior is conditioned
+        on the images of the next ``lag`` frames as well, by mapping its draws of ``[G, y]`` from the filtered
+        Gaussian moments onto the smoothed ones that the history carries (:func:`_smooth_summary`;
+        0 = filtering only). The last frames of a sequence get the lag there is.
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term in the *sampled* posterior (1 = eq. 5).
     n_walkers: walkers of the ensemble (a run's cost is linear in walkers, its length - 50 τ - is not).
         With fewer than ``2·dim`` the local move is a Gaussian random walk instead of DEMove (:func:`_moves`).
@@ -107,6 +112,7 @@ class McmcConfig:
 
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
     history: str = "gaussian"
+    lag: int = 0
     variance_weight: float = 1.0
     n_walkers: int = 16
     independence_weight: float = 0.9
@@ -136,6 +142,9 @@ class McmcConfig:
                              f"{self.proposal_components} and {self.proposal_draws}")
         if self.history not in ("map", "gaussian"):
             raise InputError(f"history must be 'map' or 'gaussian', got {self.history!r}")
+        if int(self.lag) < 0 or (int(self.lag) > 0 and self.history != "gaussian"):
+            raise InputError(f"lag must be >= 0, and > 0 only with history='gaussian'; got {self.lag} with "
+                             f"history={self.history!r}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
             raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
                              f"{self.independence_weight} and {self.latent_weight}")
@@ -610,6 +619,7 @@ class _FrameJob:
 class _FrameSummary:
     theta_mean: np.ndarray
     state_cov: np.ndarray             # covariance of the draws of [G, y] (the dynamics' state)
+    draws: np.ndarray | None          # the summary's draws of θ, kept for fixed-lag smoothing (lag > 0)
     joints_mean: np.ndarray
     joints_q05: np.ndarray
     joints_q95: np.ndarray
@@ -624,6 +634,16 @@ class _FrameSummary:
     runtime_s: float
 
 
+def _draw_summary(model: map_backend.MapModel, draws: np.ndarray, n_store: int, rng) -> dict:
+    """The joints' mean and 5 %/95 % quantiles over ``draws (S, dim)`` of θ, and ``n_store`` of them kept."""
+    sl = model.params.slices
+    joints = model.skeleton.forward(model.layout.join(draws[:, sl["G"]], draws[:, sl["y"]]))
+    keep = rng.choice(len(draws), size=n_store, replace=len(draws) < n_store)
+    return {"joints_mean": joints.mean(axis=0), "joints_q05": np.quantile(joints, 0.05, axis=0),
+            "joints_q95": np.quantile(joints, 0.95, axis=0), "store_theta": draws[keep],
+            "store_joints": joints[keep]}
+
+
 def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
     """Sample one frame and reduce the draws to what the result file needs (runs in a worker)."""
     with single_blas_thread():
@@ -635,20 +655,14 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
         fs = sample_frame(posterior, start, model.prior, model.params, cfg, rng)
         S = len(fs.theta)
         summary_idx = rng.choice(S, size=min(S, cfg.n_summary), replace=False) if S > cfg.n_summary else np.arange(S)
-        sl = model.params.slices
         th = fs.theta[summary_idx]
-        joints = model.skeleton.forward(model.layout.join(th[:, sl["G"]], th[:, sl["y"]]))
-        keep = rng.choice(len(th), size=cfg.n_store, replace=len(th) < cfg.n_store)
         mean = fs.theta.mean(axis=0)
         n_state = model.params.slices["y"].stop
         return _FrameSummary(
             theta_mean=mean,
             state_cov=np.atleast_2d(np.cov(fs.theta[:, :n_state].T)),
-            joints_mean=joints.mean(axis=0),
-            joints_q05=np.quantile(joints, 0.05, axis=0),
-            joints_q95=np.quantile(joints, 0.95, axis=0),
-            store_theta=th[keep],
-            store_joints=joints[keep],
+            draws=th if cfg.lag > 0 else None,
+            **_draw_summary(model, th, cfg.n_store, rng),
             log_posterior=float(posterior.logp(mean)),
             ess=float(np.min(fs.ess)),
             tau=float(np.max(fs.tau)),
@@ -659,24 +673,47 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
         )
 
 
-def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, rng) -> list:
+def _smooth_summary(model: map_backend.MapModel, summary: _FrameSummary, moments, n_store: int, rng) -> _FrameSummary:
+    """Frame s's summary conditioned on later images: its draws of ``z = [G, y]`` moved by the
+    :func:`gaussian_transport` from the filtered moments (the draws' own) to the smoothed ``moments``
+    (mean, cov) that the Gaussian history carries for it; x is kept. Exact for Gaussian posteriors."""
+    n = model.params.slices["y"].stop
+    M, offset = gaussian_transport(summary.theta_mean[:n], summary.state_cov, *moments)
+    draws = summary.draws.copy()
+    draws[:, :n] = draws[:, :n] @ M.T + offset
+    mean = summary.theta_mean.copy()
+    mean[:n] = moments[0]
+    return replace(summary, theta_mean=mean, state_cov=np.asarray(moments[1]), draws=None,
+                   **_draw_summary(model, draws, n_store, rng))
+
+
+def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, config: McmcConfig, rng) -> list:
     """Sample the frames in sequence, each conditioned on a Gaussian over the previous two frames'
     states propagated from their draws (``McmcConfig.history = "gaussian"``, :mod:`sgprob.inference.history`).
 
     Frame 0 has no dynamics, frame 1 the looser zero-velocity dynamics (``first_frame_sigma_scale``), as
     in :func:`map_backend.frame_posterior`. Besides the MAP estimate, the prediction's mean (with the
-    MAP's latent) is a start point of each frame's sampler.
+    MAP's latent) is a start point of each frame's sampler. With ``config.lag`` > 0 the history keeps
+    ``lag + 1`` frames, and each frame's summary is smoothed once ``lag`` later frames are in it.
     """
     n = model.params.slices["y"].stop
     history, out = None, []
-    for job, r in zip(jobs, mcmc.spawn_generators(rng, len(jobs))):
+    rngs = mcmc.spawn_generators(rng, len(jobs))
+    smoothing = mcmc.spawn_generators(rng, len(jobs)) if config.lag > 0 else None
+    for t, (job, r) in enumerate(zip(jobs, rngs)):
         if history is not None:
             dynamics, A, noise = map_backend.gaussian_dynamics(model, history, job.theta_map)
             job = replace(job, history=(), extra=job.extra + (dynamics,), other_starts=(dynamics.mean_theta,))
         summary = _sample_job(job, r)
         moments = summary.theta_mean[:n], summary.state_cov
-        history = GaussianHistory.start(*moments) if history is None else history.update(A, noise, *moments)
+        history = (GaussianHistory.start(*moments, window=max(2, config.lag + 1)) if history is None
+                   else history.update(A, noise, *moments))
         out.append(summary)
+        if config.lag > 0:
+            # Frame t − lag now has `lag` later frames; at the end every frame still pending gets those there are.
+            for s in [t - config.lag] if t < len(jobs) - 1 else range(t - config.lag, t):
+                if s >= 0:
+                    out[s] = _smooth_summary(model, out[s], history.marginal(t - s), config.n_store, smoothing[s])
     return out
 
 
@@ -693,7 +730,8 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
     the MAP estimates are every frame's conditioning (eq. 9) and the runs are spread over ``n_jobs``
     processes (:func:`mcmc.map_frames`; the result does not depend on ``n_jobs``); with ``"gaussian"``
     each frame is conditioned on a Gaussian propagated from the previous frames' draws, in sequence
-    (``n_jobs`` unused). ``joints3d`` is the posterior mean of each joint coordinate, ``joints3d_q05``/``q95`` its
+    (``n_jobs`` unused), and with ``config.lag`` > 0 each frame's output is smoothed over the next ``lag``
+    frames (:class:`McmcConfig`). ``joints3d`` is the posterior mean of each joint coordinate, ``joints3d_q05``/``q95`` its
     5 %/95 % quantiles; ``latent``, ``pose`` and ``root`` are posterior means of x, y and G. Extras:
     ``samples_latent (T, S, q)``, ``samples3d (T, S, J, 3)`` (S = ``config.n_store`` draws per frame;
     absent when 0), ``ess (T,)`` (min over dimensions), ``autocorr_time (T,)`` (max over dimensions),
@@ -724,7 +762,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
                 missing.append(t)
             jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, box if not history else ()))
     if config.history == "gaussian":
-        out = _sample_with_gaussian_history(model, jobs, np.random.default_rng(rng))
+        out = _sample_with_gaussian_history(model, jobs, config, np.random.default_rng(rng))
     else:
         out = mcmc.map_frames(_sample_job, jobs, n_jobs=n_jobs, seed=np.random.default_rng(rng))
 
