@@ -110,7 +110,7 @@ def test_independence_move_density_and_block_evaluation():
     move = pm.StudentIndependenceMove(df=5.0, scale=2.0, block_steps=7)
     u = np.random.default_rng(0).standard_normal((4, 3))
     # ln q(u) up to a constant for the t density, computed independently.
-    np.testing.assert_allclose(move._log_q(u), -0.5 * (5 + 3) * np.log(1 + np.sum(u * u, -1) / (5 * 4.0)))
+    np.testing.assert_allclose(move.log_q(u), -0.5 * (5 + 3) * np.log(1 + np.sum(u * u, -1) / (5 * 4.0)))
     calls = []
     target = GaussianLogDensity(np.zeros(3), np.eye(3))
 
@@ -143,7 +143,7 @@ def test_mixture_proposal_density_and_draws():
     u = rng.standard_normal((50, 3)) * 2
     want = logsumexp([np.log(pi) + multivariate_t(a, scale ** 2 * b @ b.T, df=df).logpdf(u)
                       for pi, (a, b, _) in zip(pis, components)], axis=0)
-    diff = move._log_q(u) - want
+    diff = move.log_q(u) - want
     np.testing.assert_allclose(diff, diff[0], atol=1e-10)
     draws = move.draw(rng, 200_000, 3)
     means = np.array([a for a, _, _ in components])
@@ -157,7 +157,7 @@ def test_mixture_proposal_density_and_draws():
     with pytest.raises(InputError):
         pm.StudentIndependenceMove(components=[])
     with pytest.raises(InputError):
-        move._log_q(np.zeros((2, 4)))
+        move.log_q(np.zeros((2, 4)))
 
 
 class _TwoModes:

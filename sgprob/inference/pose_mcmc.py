@@ -340,7 +340,8 @@ class StudentIndependenceMove(emcee.moves.Move):
             raise InputError(f"the proposal's components have dimension {self.components.dim}, the walkers {n}")
         return self.components
 
-    def _log_q(self, u):
+    def log_q(self, u) -> np.ndarray:
+        """``ln q(u)`` of the proposal for ``u (..., n)``, up to a constant shared by all components."""
         return self._mixture(u.shape[-1]).log_density(u, self.df, self.scale)
 
     def draw(self, random, k: int, n: int) -> np.ndarray:
@@ -352,7 +353,7 @@ class StudentIndependenceMove(emcee.moves.Move):
         log_prob, _ = model.compute_log_prob_fn(proposals)
         shape = (self.block_steps, n_walkers)
         self._buffer = (proposals.reshape(*shape, n), np.asarray(log_prob).reshape(shape),
-                        self._log_q(proposals).reshape(shape))
+                        self.log_q(proposals).reshape(shape))
         self._owner, self._next = model.compute_log_prob_fn, 0
 
     def propose(self, model, state):
@@ -362,7 +363,7 @@ class StudentIndependenceMove(emcee.moves.Move):
             self._refill(model, n_walkers, n)
         u, log_prob, log_q = (b[self._next] for b in self._buffer)
         self._next += 1
-        log_ratio = log_prob - state.log_prob + self._log_q(state.coords) - log_q
+        log_ratio = log_prob - state.log_prob + self.log_q(state.coords) - log_q
         accepted = np.log(model.random.rand(n_walkers)) < log_ratio
         return self.update(state, emcee.State(u.copy(), log_prob=log_prob.copy()), accepted), accepted
 
@@ -528,7 +529,7 @@ def mixture_proposal(base, white: Reparametrized, scale, config: McmcConfig, rng
         move = StudentIndependenceMove(config.proposal_df, config.proposal_scale, components=components)
         u = move.draw(rng, int(config.proposal_draws), n)
         log_p = white.logp_batch(u)
-        log_w = np.where(np.isfinite(log_p), log_p - move._log_q(u), -np.inf)
+        log_w = np.where(np.isfinite(log_p), log_p - move.log_q(u), -np.inf)
         if refine is None or len(components) >= config.proposal_components or not np.any(np.isfinite(log_w)):
             return components, u, log_w
         phi = refine(white.to_theta(u[int(np.argmax(log_w))]))
