@@ -341,15 +341,21 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
     history = tuple(history)
     if dynamics is not None:
         components.append(dynamics)
-    elif len(history) >= 2:
-        components.append(SecondOrderDynamics(history[-1], history[-2], model.sigma_G, model.sigma_y,
-                                              model.params, cfg.damping_G, cfg.damping_y))
-    elif len(history) == 1:
-        s = cfg.first_frame_sigma_scale
-        components.append(SecondOrderDynamics(history[-1], history[-1], s * model.sigma_G, s * model.sigma_y,
-                                              model.params))
+    elif history:
+        # With one previous frame prev2 = prev1: a zero velocity, whatever the damping.
+        prev2 = history[-2] if len(history) >= 2 else history[-1]
+        sigma_G, sigma_y = _dynamics_sigmas(model, len(history))
+        components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, cfg.damping_G,
+                                              cfg.damping_y))
     components.extend(extra_components)
     return FramePosterior(components)
+
+
+def _dynamics_sigmas(model: MapModel, previous_frames: int) -> tuple:
+    """The dynamics' noise ``(σ_G, σ_y)`` given that many previous frames: after only one (frame 1) the
+    zero-velocity prediction is looser by ``first_frame_sigma_scale``."""
+    scale = model.config.first_frame_sigma_scale if previous_frames == 1 else 1.0
+    return scale * model.sigma_G, scale * model.sigma_y
 
 
 def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tuple:
@@ -360,8 +366,7 @@ def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tu
     cfg = model.config
     n = model.params.slices["y"].stop
     kappa = np.r_[np.full(6, cfg.damping_G), np.full(n - 6, cfg.damping_y)]
-    scale = cfg.first_frame_sigma_scale if history.frames == 1 else 1.0
-    noise = np.diag((scale * np.r_[model.sigma_G, model.sigma_y]) ** 2)
+    noise = np.diag(np.r_[_dynamics_sigmas(model, history.frames)] ** 2)
     A = history.transition(kappa)
     mean, cov = history.predict(A, noise)
     return GaussianPrediction(mean, cov, model.params, template), A, noise
