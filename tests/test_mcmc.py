@@ -62,7 +62,12 @@ def test_result_bookkeeping(gauss6_result):
 def test_integrated_time_equals_emcees_estimator():
     rng = np.random.default_rng(0)
     x = np.cumsum(rng.standard_normal((700, 8, 3)), axis=0) * 0.1 + rng.standard_normal((700, 8, 3))
-    np.testing.assert_allclose(mcmc.integrated_time(x), emcee.autocorr.integrated_time(x, tol=0), rtol=1e-10)
+    # Single-precision transforms (mcmc.integrated_time's docstring): ~1e-7 relative.
+    np.testing.assert_allclose(mcmc.integrated_time(x), emcee.autocorr.integrated_time(x, tol=0), rtol=1e-6)
+    stuck = x.copy()
+    stuck[:, 3, 1] = 0.5
+    tau = mcmc.integrated_time(stuck)
+    assert np.isnan(tau[1]) and np.all(np.isfinite(tau[[0, 2]]))
     # An AR(1) chain with coefficient a has τ = (1 + a) / (1 − a) = 9 for a = 0.8.
     a, y = 0.8, np.zeros((20_000, 16, 1))
     eps = rng.standard_normal(y.shape)
@@ -87,6 +92,21 @@ def test_runs_are_reproducible_and_leave_the_global_rng_alone():
     r1 = mcmc.run(st, target, min_steps=100, max_steps=100, rng=9)
     r2 = mcmc.run(st, target, min_steps=100, max_steps=100, rng=9)
     np.testing.assert_array_equal(r1.samples, r2.samples)
+
+
+def test_the_rng_state_carries_over_between_steps_and_chunks():
+    # emcee's per-step copy of the RNG state is skipped (mcmc._Sampler): the state a run ends with, and
+    # the RNG across run()'s chunks, must still continue the random stream exactly.
+    target = correlated_gaussian(3, seed=2)
+    st = mcmc.init(target, target.mean, rng=0)
+    whole, chain, _ = mcmc.step(st, target, 30)
+    first, head, _ = mcmc.step(st, target, 10)
+    second, tail, _ = mcmc.step(first, target, 20)
+    np.testing.assert_array_equal(np.concatenate([head, tail]), chain)
+    np.testing.assert_array_equal(second.coords, whole.coords)
+    # run() samples in chunks between its τ checks (here at steps 50 and 100).
+    chunked = mcmc.run(st, target, min_steps=50, max_steps=100, check_every=50)
+    np.testing.assert_array_equal(chunked.state.coords, mcmc.step(st, target, 100)[0].coords)
 
 
 class _SerialPool:

@@ -128,6 +128,19 @@ def test_independence_move_density_and_block_evaluation():
         pm.StudentIndependenceMove(block_steps=0)
 
 
+def test_independence_move_mixed_with_a_local_move_keeps_the_target():
+    # The move caches ln q at the walkers and recomputes it only where another move has moved them: with
+    # an off-centre proposal, a stale ln q after the random-walk steps would bias the chain.
+    target = GaussianLogDensity(np.zeros(3), np.eye(3))
+    move = pm.StudentIndependenceMove(df=5.0, scale=1.5, components=[(np.array([1.5, 0.0, 0.0]), np.eye(3), 0.0)])
+    state = mcmc.init(target, np.zeros(3), scale=1.0, n_walkers=16, rng=2)
+    result = mcmc.run(state, target, min_steps=4000, max_steps=4000, moves=[(move, 0.5),
+                      (emcee.moves.GaussianMove(0.6), 0.5)])
+    se = 1.0 / np.sqrt(result.ess)
+    assert np.all(np.abs(result.samples.mean(0)) < 4 * se)
+    np.testing.assert_allclose(result.samples.var(0), 1.0, atol=0.08)
+
+
 def test_mixture_proposal_density_and_draws():
     """ln q of a two-component t mixture equals scipy's mixture density up to one constant, and the
     draws have the mixture's mean and covariance."""
