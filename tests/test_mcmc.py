@@ -109,6 +109,20 @@ def test_the_rng_state_carries_over_between_steps_and_chunks():
     np.testing.assert_array_equal(chunked.state.coords, mcmc.step(st, target, 100)[0].coords)
 
 
+def test_a_run_short_of_min_ess_at_max_steps_goes_on_until_it_has_it():
+    target = GaussianLogDensity(np.zeros(2), np.eye(2))
+    slow = emcee.moves.GaussianMove(0.02)     # τ of hundreds of steps: 1000 steps give ESS < 200
+    st = mcmc.init(target, np.zeros(2), scale=1.0, n_walkers=8, rng=1)
+    plain = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow)
+    assert plain.n_steps == 1000 and plain.ess.min() < 200
+    extended = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow, min_ess=200, max_extra_steps=20_000)
+    assert 1000 < extended.n_steps <= 21_000 and extended.ess.min() >= 200 and not extended.converged
+    capped = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow, min_ess=200, max_extra_steps=300)
+    assert capped.n_steps == 1300 and capped.ess.min() < 200
+    with pytest.raises(InputError):
+        mcmc.run(st, target, min_steps=10, max_steps=20, min_ess=-1)
+
+
 class _SerialPool:
     map = staticmethod(lambda f, xs: list(map(f, xs)))
 

@@ -106,6 +106,16 @@ def test_sample_frame_recovers_a_gaussian():
     np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.1 * np.abs(target.cov).max())
 
 
+def test_sample_frame_extends_a_run_short_of_min_ess():
+    target = GaussianLogDensity(np.zeros(3), np.eye(3))
+    config = pm.McmcConfig(n_walkers=8, min_steps=100, max_steps=100, check_every=50, min_ess=2000, ess_extension=3)
+    fs = pm.sample_frame(target, np.full(3, 0.1), config=config, rng=0)
+    assert 100 < fs.n_steps <= 400 and not fs.converged
+    assert pm.sample_frame(target, np.full(3, 0.1), config=replace(config, min_ess=0), rng=0).n_steps == 100
+    with pytest.raises(InputError):
+        pm.McmcConfig(min_ess=-1)
+
+
 def test_independence_move_density_and_block_evaluation():
     move = pm.StudentIndependenceMove(df=5.0, scale=2.0, block_steps=7)
     u = np.random.default_rng(0).standard_normal((4, 3))

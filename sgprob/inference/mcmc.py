@@ -326,6 +326,8 @@ def run(
     rng=None,
     progress: bool = False,
     pool=None,
+    min_ess: float = 0.0,
+    max_extra_steps: int = 0,
 ) -> SamplingResult:
     """Sample until the chain is ``tau_factor`` autocorrelation times long (see the module docstring).
 
@@ -345,6 +347,9 @@ def run(
     rng : if given, re-seeds emcee's RandomState from it; otherwise the state's RNG state continues.
     progress : show a tqdm bar.
     pool : an object with ``map``; then ``density.logp`` is evaluated walker by walker through it.
+    min_ess, max_extra_steps : a run that reaches ``max_steps`` unconverged with a smallest ESS below
+        ``min_ess`` goes on, by up to ``max_extra_steps`` more steps, until its ESS (re-estimated after each
+        extension, sized from the current τ) reaches ``min_ess``; it stays ``converged=False``.
     """
     min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
     if not (2 <= min_steps <= max_steps):
@@ -354,6 +359,8 @@ def run(
         raise InputError(f"check_every must be >= 1, got {check_every}")
     if tau_factor <= 0 or tau_rtol <= 0:
         raise InputError("tau_factor and tau_rtol must be positive")
+    if min_ess < 0 or int(max_extra_steps) < 0:
+        raise InputError(f"min_ess and max_extra_steps must be >= 0, got {min_ess}, {max_extra_steps}")
     if rng is not None:
         state = replace(state, random_state=_seed_random_state(np.random.default_rng(rng)))
     sampler = _make_sampler(state, density, moves, pool)
@@ -389,21 +396,24 @@ def run(
                 # interval before that (each check costs O(chain length)).
                 needed = check_every * int(tau_factor * tau.max() // check_every) - check_every
                 next_check = max(next_check, needed)
+        # The loop always ends with a check at the last step: tau is the whole chain's estimate.
+        burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
+        limit = max_steps + int(max_extra_steps)
+        while min_ess > 0 and not converged and sampler.iteration < limit and not np.all(ess >= min_ess):
+            # Enough steps for min_ess at the current τ (10 % spare), at least one check interval.
+            needed = burn + 1.1 * min_ess * np.nanmax(tau_after) / state.n_walkers if np.all(np.isfinite(tau_after)) \
+                else limit
+            chunk = int(min(limit - sampler.iteration, max(check_every, math.ceil(needed) - sampler.iteration)))
+            sampler.run_mcmc(None, chunk, skip_initial_state_check=True)
+            if bar is not None:
+                bar.update(chunk)
+            burn, thin, tau_after, ess = _post_burn_in(sampler, integrated_time(sampler.get_chain()))
     finally:
         if bar is not None:
             bar.close()
 
     n_steps = int(sampler.iteration)
-    tau_full = tau  # the loop always ends with a check at the last step
-    if np.all(np.isfinite(tau_full)):
-        burn = math.ceil(2.0 * tau_full.max())
-        thin = max(1, int(0.5 * tau_full.min()))
-    else:
-        burn, thin = n_steps // 2, 1
-    # An unconverged short run may have 2τ > n_steps; keep at least the second half.
-    burn = min(burn, n_steps // 2)
-    tau = integrated_time(sampler.get_chain(discard=burn))
-    ess = state.n_walkers * (n_steps - burn) / tau
+    tau = tau_after
     # The rule was checked on the estimate of the check (whole chain, thinned); the τ reported is the
     # post-burn-in one, which can be a few per cent larger. The flag holds for the reported τ too.
     converged = converged and bool(np.all(tau_factor * tau < n_steps))
@@ -423,6 +433,20 @@ def run(
         converged=converged,
         state=final,
     )
+
+
+def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Burn-in, thinning, τ and ESS after burn-in of a sampler's chain, given the whole chain's τ."""
+    n_steps = int(sampler.iteration)
+    if np.all(np.isfinite(tau_full)):
+        burn = math.ceil(2.0 * tau_full.max())
+        thin = max(1, int(0.5 * tau_full.min()))
+    else:
+        burn, thin = n_steps // 2, 1
+    # An unconverged short run may have 2τ > n_steps; keep at least the second half.
+    burn = min(burn, n_steps // 2)
+    tau = integrated_time(sampler.get_chain(discard=burn))
+    return burn, thin, tau, sampler.nwalkers * (n_steps - burn) / tau
 
 
 def sample(density: LogDensity, center, scale=1e-3, n_walkers: int | None = None, rng=None, **run_kwargs

@@ -101,6 +101,11 @@ class McmcConfig:
         below which a mode found counts as one already there.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
+    min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that reaches ``max_steps`` without meeting
+        the τ rule and with fewer than ``min_ess`` effective samples (e.g. 200, the issue's target) runs up to
+        ``ess_extension · max_steps`` more steps to get them (:func:`mcmc.run`); it is still reported as not
+        converged. Off by default: on the walk the longer chains also find longer τ, so some frames still end
+        below 200, and single frames take 7-9 s (``docs/uncertainty.md``).
     refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
     hessian_step: finite-difference step of the Laplace Hessian (in φ units).
     n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
@@ -125,6 +130,8 @@ class McmcConfig:
     block_steps: int = 64
     min_steps: int = 200
     max_steps: int = 5000
+    min_ess: float = 0.0
+    ess_extension: float = 1.0
     check_every: int = 50
     tau_factor: float = 50.0
     tau_rtol: float = 0.1
@@ -145,6 +152,8 @@ class McmcConfig:
         if int(self.lag) < 0 or (int(self.lag) > 0 and self.history != "gaussian"):
             raise InputError(f"lag must be >= 0, and > 0 only with history='gaussian'; got {self.lag} with "
                              f"history={self.history!r}")
+        if self.min_ess < 0 or self.ess_extension < 0:
+            raise InputError(f"min_ess and ess_extension must be >= 0, got {self.min_ess} and {self.ess_extension}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
             raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
                              f"{self.independence_weight} and {self.latent_weight}")
@@ -606,7 +615,8 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
         latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=_moves(config, state.n_walkers, white.dim, latent, components))
+                      moves=_moves(config, state.n_walkers, white.dim, latent, components),
+                      min_ess=config.min_ess, max_extra_steps=int(config.ess_extension * config.max_steps))
 
     def to_theta(u):
         phi = white.to_theta(u)
