@@ -597,8 +597,8 @@ class SecondOrderDynamics:
     blocks (the paper prints ``2y_{t−1} + y_{t−2}``, a typo for the constant-velocity prediction).
     The latent x has no dynamics: the pose prior ties it to y.
 
-    ``damping_G``, ``damping_y`` (κ, default 1 = the paper) shrink the velocity of the prediction,
-    ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2})``. With κ = 1 a constant velocity costs nothing, so a velocity the
+    ``damping_G`` (scalar or ``(6,)``), ``damping_y`` (κ, default 1 = the paper) shrink the velocity of the
+    prediction, ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2})``. With κ = 1 a constant velocity costs nothing, so a velocity the
     image does not observe (the root's depth, seen from one camera) persists and integrates into a
     drift of metres; κ < 1 lets such a velocity decay.
 
@@ -612,7 +612,7 @@ class SecondOrderDynamics:
         the :class:`ParameterLayout` of θ.
     """
 
-    def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout, damping_G: float = 1.0,
+    def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout, damping_G=1.0,
                  damping_y: float = 1.0):
         sl_G, sl_y, _ = _blocks(params)
         self.params = params
@@ -628,11 +628,15 @@ class SecondOrderDynamics:
         sigma = np.r_[sg, sy]
         if not np.all(np.isfinite(sigma) & (sigma > 0)):
             raise InputError("dynamics standard deviations must be positive and finite")
-        if not (0.0 <= damping_G <= 1.0 and 0.0 <= damping_y <= 1.0):
+        try:
+            kappa = np.r_[np.broadcast_to(np.asarray(damping_G, dtype=float), (6,)),
+                          np.full(len(sy), float(damping_y))]
+        except (TypeError, ValueError):
+            raise InputError("damping_G must be a scalar or (6,), damping_y a scalar") from None
+        if not np.all((kappa >= 0.0) & (kappa <= 1.0)):
             raise InputError(f"dampings must lie in [0, 1], got {damping_G}, {damping_y}")
         self.sigma = sigma
         self._precision = 1.0 / sigma ** 2
-        kappa = np.r_[np.full(6, float(damping_G)), np.full(len(sy), float(damping_y))]
         self.mean_theta = prev1.copy()
         self.mean_theta[self._gy] = prev1[self._gy] + kappa * (prev1[self._gy] - prev2[self._gy])
 

@@ -220,8 +220,15 @@ def test_dynamics_value_gradient_mean():
     np.testing.assert_allclose(damped.mean[:6], prev1[:6] + 0.5 * (prev1[:6] - prev2[:6]))
     np.testing.assert_allclose(damped.mean[6:], prev1[6:10])
     assert check_gradient(damped, theta) < 1e-6
+    kappa = np.r_[0.5, 0.5, 0.5, 1.0, 1.0, 1.0]     # per root channel: translation damped, rotation not
+    per_channel = SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=kappa)
+    np.testing.assert_allclose(per_channel.mean[:6], prev1[:6] + kappa * (prev1[:6] - prev2[:6]))
     with pytest.raises(InputError):
         SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=1.5)
+    with pytest.raises(InputError):
+        SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=np.ones(4))
+    with pytest.raises(InputError):
+        SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=np.r_[kappa[:5], 1.2])
     with pytest.raises(InputError):
         SecondOrderDynamics(prev1, prev2, sG, -1.0, params)
     with pytest.raises(InputError):

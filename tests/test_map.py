@@ -200,6 +200,20 @@ def test_prior_weights_must_end_at_one(walk, walk_obs):
             map_backend.init(bundle, obs, config=replace(FAST, prior_weights=weights))
 
 
+def test_root_damping_per_translation_and_rotation(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    model = map_backend.init(bundle, obs, config=replace(FAST, damping_G=(0.5, 1.0))).model
+    np.testing.assert_array_equal(model.damping_G, [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+    rng = np.random.default_rng(0)
+    prev2, prev1 = rng.standard_normal((2, model.params.size))
+    dynamics = map_backend.frame_posterior(model, obs.uv[2], obs.confidence[2], history=(prev2, prev1)).components[-1]
+    np.testing.assert_allclose(dynamics.mean[:6], prev1[:6] + model.damping_G * (prev1[:6] - prev2[:6]))
+    np.testing.assert_array_equal(map_backend.init(bundle, obs, config=FAST).model.damping_G, np.full(6, FAST.damping_G))
+    with pytest.raises(InputError, match="damping_G"):
+        map_backend.init(bundle, obs, config=replace(FAST, damping_G=(0.5, 1.0, 1.0)))
+
+
 def test_laplace_history(walk, walk_obs):
     """history="laplace": frame 0 (no dynamics) is the same as with the MAP history, later frames are
     conditioned on the propagated Gaussian (a different track, still far better than no prior; which

@@ -77,6 +77,7 @@ class MapConfig:
         standard deviation over the training poses, floored (radians).
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
+        ``damping_G`` is one value for the six root channels or a pair ``(translation, rotation)``.
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
         by the wide search (the best-ranked ones).
     prior_weights: continuation schedule of the prior weight (the searches of frames 0-1 and the wide
@@ -107,7 +108,7 @@ class MapConfig:
     sigma_y_fraction: float = 1.0
     sigma_y_floor: float = 0.05
     first_frame_sigma_scale: float = 3.0
-    damping_G: float = 0.5
+    damping_G: float | tuple[float, float] = 0.5
     damping_y: float = 1.0
     n_neighbours: int = 3
     n_starts: int = 4
@@ -141,6 +142,7 @@ class MapModel:
     params: ParameterLayout
     sigma_G: np.ndarray
     sigma_y: np.ndarray
+    damping_G: np.ndarray          # (6,) per root channel
     train_y: np.ndarray
     train_x: np.ndarray
     root_init: np.ndarray
@@ -304,7 +306,8 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     params = frame_layout(D, q)
     train_x = (np.asarray(prior.infer_latent(train_y), dtype=float) if use_prior
                else np.zeros((len(train_y), 0)))
-    sigma_G = np.r_[np.full(3, config.sigma_G[0]), np.full(3, config.sigma_G[1])]
+    sigma_G = _per_root_channel(config.sigma_G, "sigma_G")
+    damping_G = _per_root_channel(config.damping_G, "damping_G")
     sigma_y = np.maximum(config.sigma_y_fraction * train_y.std(axis=0), config.sigma_y_floor)
     coords = DeltaCoordinates(prior, params) if (use_prior and config.reparametrize) else None
     # The image term without observations: each frame's is a copy sharing its kinematics.
@@ -312,8 +315,18 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
                                         np.zeros(len(kidx)), sigma=config.sigma_px, robust=config.robust,
                                         params=params)
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
-                     sigma_G, sigma_y, train_y, train_x, root_init, config, coords, likelihood)
+                     sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, coords, likelihood)
     return MapState(model)
+
+
+def _per_root_channel(value, name: str) -> np.ndarray:
+    """``(6,)`` values for the root channels (translations first) from one number or a pair
+    ``(translation, rotation)`` of the config."""
+    try:
+        pair = np.broadcast_to(np.asarray(value, dtype=float), (2,))
+    except (TypeError, ValueError):
+        raise InputError(f"config.{name} must be a number or a pair (translation, rotation), got {value!r}") from None
+    return np.repeat(pair, 3)
 
 
 # ---------------------------------------------------------------------------- optimisation
@@ -345,7 +358,7 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
         # With one previous frame prev2 = prev1: a zero velocity, whatever the damping.
         prev2 = history[-2] if len(history) >= 2 else history[-1]
         sigma_G, sigma_y = _dynamics_sigmas(model, len(history))
-        components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, cfg.damping_G,
+        components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, model.damping_G,
                                               cfg.damping_y))
     components.extend(extra_components)
     return FramePosterior(components)
@@ -365,7 +378,7 @@ def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tu
     ``template``: a θ whose latent fills the prediction's ``mean_theta``."""
     cfg = model.config
     n = model.params.slices["y"].stop
-    kappa = np.r_[np.full(6, cfg.damping_G), np.full(n - 6, cfg.damping_y)]
+    kappa = np.r_[model.damping_G, np.full(n - 6, cfg.damping_y)]
     noise = np.diag(np.r_[_dynamics_sigmas(model, history.frames)] ** 2)
     A = history.transition(kappa)
     mean, cov = history.predict(A, noise)
