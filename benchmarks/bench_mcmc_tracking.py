@@ -47,6 +47,7 @@ from sgprob.inference import pose_mcmc as pm
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
+from sgprob.tracking import backend_config
 from sgprob.training import train_prior
 
 
@@ -174,7 +175,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench_mcmc_tracking.json")
     parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields (every part)")
     args = parser.parse_args()
-    args.mcmc = pm.McmcConfig(**json.loads(args.config))
+    args.mcmc = backend_config("mcmc", args.config)
     report = {"config": json.loads(args.config)}
     for name in args.parts.split(","):
         report[name] = PARTS[name](args)

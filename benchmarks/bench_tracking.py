@@ -50,6 +50,7 @@ from sgprob.mocap import (
 from sgprob.models import PPCA, SGPLVM, PriorBundle
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
+from sgprob.tracking import backend_config
 
 # "sgplvm" is the SGPLVM at q = 2 (the paper's), kept under its old name; "sgplvm3" is q = 3, to compare
 # with "pca3" at the same latent dimension.
@@ -179,7 +180,7 @@ def main(argv=None) -> int:
     unknown = [k for k in kinds if k not in PRIORS]
     if unknown:
         parser.error(f"unknown priors {unknown}; choose from {PRIORS}")
-    config = map_backend.MapConfig(**json.loads(args.config))
+    config = backend_config("map", args.config)
     wanted = args.scenarios.split(",")
     train_kinds = [k for k in kinds if k != "none"] or ["pca2"]
 

@@ -20,7 +20,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
-import json
 import sys
 
 import bench_tracking
@@ -28,6 +27,7 @@ import numpy as np
 
 from sgprob.inference import map as map_backend
 from sgprob.observations import simulate
+from sgprob.tracking import backend_config
 
 
 def _dynamics_parts(dynamics, theta, sl) -> tuple[float, float, float]:
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     parser.add_argument("--config", default="{}", help="JSON overrides of MapConfig fields")
     args = parser.parse_args(argv)
     start, stop = (int(v) for v in args.frames.split(":"))
-    config = map_backend.MapConfig(**json.loads(args.config))
+    config = backend_config("map", args.config)
     scenarios = (bench_tracking.golf_scenarios if args.scenario.startswith("golf") else bench_tracking.walk_scenarios)
     found = [s for s in scenarios([args.prior]) if s[0] == args.scenario]
     if not found:

@@ -115,36 +115,24 @@ def cmd_simulate(args: argparse.Namespace) -> str:
 def cmd_track(args: argparse.Namespace) -> str:
     from sgprob.models import load_model
     from sgprob.observations import read_observations
-    from sgprob.tracking import track
+    from sgprob.tracking import backend_config, track
 
-    config = None
+    fields = {}
     if args.move_steps:
         if args.backend != "pf":
             raise InputError("--move-steps applies to --backend pf only")
-        from sgprob.inference.pose_particle import PFConfig
-
-        config = PFConfig(move_steps=args.move_steps)
+        fields["move_steps"] = args.move_steps
     if args.history is not None:
         choices = {"mcmc": ("gaussian", "map"), "map": ("map", "laplace")}.get(args.backend, ())
         if args.history not in choices:
             raise InputError(f"--history {args.history} does not apply to --backend {args.backend} "
                              "(mcmc: gaussian or map; map: map or laplace)")
-        if args.backend == "mcmc":
-            from sgprob.inference.pose_mcmc import McmcConfig
-
-            config = McmcConfig(history=args.history)
-        else:
-            from sgprob.inference.map import MapConfig
-
-            config = MapConfig(history=args.history)
+        fields["history"] = args.history
     if args.lag:
         if args.backend != "mcmc":
             raise InputError("--lag applies to --backend mcmc only")
-        from dataclasses import replace
-
-        from sgprob.inference.pose_mcmc import McmcConfig
-
-        config = replace(config or McmcConfig(), lag=args.lag)
+        fields["lag"] = args.lag
+    config = backend_config(args.backend, args.config, **fields) if (fields or args.config) else None
     bundle = load_model(args.model)
     observations = read_observations(args.observations, skeleton=bundle.skeleton)
     result = track(
@@ -292,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "the previous estimates (map, default) or a Gaussian from their Laplace approximations")
     trk.add_argument("--lag", type=int, default=0,
                      help="mcmc with the Gaussian history: smooth each frame over the next LAG frames (0: filter)")
+    trk.add_argument("--config", default=None, metavar="JSON",
+                     help="overrides of the backend's configuration (MapConfig, McmcConfig or PFConfig) as a JSON "
+                          "object, e.g. '{\"damping_G\": [0.5, 1.0]}'; --history, --lag and --move-steps win")
     trk.add_argument("--jobs", type=int, default=1,
                      help="worker processes (mcmc with --history map, whose frames are independent)")
     trk.add_argument("--seed", type=int, default=0)

@@ -11,6 +11,45 @@ from sgprob.errors import InputError
 BACKENDS = ("map", "mcmc", "pf")
 
 
+def backend_config(backend: str, overrides: dict | str | None = None, **fields):
+    """The backend's configuration (``MapConfig``, ``McmcConfig`` or ``PFConfig``) with ``overrides``.
+
+    ``overrides``: a dict or a JSON object string of field values (lists become tuples; an ``McmcConfig``'s
+    ``map_config`` may itself be such a dict); ``fields`` are applied after them. Unknown fields, malformed
+    JSON and invalid values raise :class:`InputError` naming the field.
+    """
+    import dataclasses
+    import json
+
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if isinstance(overrides, str):
+        try:
+            overrides = json.loads(overrides)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"config: not valid JSON ({exc.msg} at character {exc.pos})") from None
+    if not isinstance(overrides or {}, dict):
+        raise InputError(f"config must be a JSON object of field values, got {type(overrides).__name__}")
+    values = {**(overrides or {}), **fields}
+    if backend == "map":
+        from sgprob.inference.map import MapConfig as cls
+    elif backend == "mcmc":
+        from sgprob.inference.pose_mcmc import McmcConfig as cls
+    else:
+        from sgprob.inference.pose_particle import PFConfig as cls
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise InputError(f"config: unknown {cls.__name__} field(s) {unknown}; known: {sorted(known)}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    if isinstance(values.get("map_config"), dict):
+        values["map_config"] = backend_config("map", values["map_config"])
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"config: invalid {cls.__name__} values {values}: {exc}") from None
+
+
 def track(bundle, observations, backend: str = "map", use_prior: bool = True, rng=None, progress: bool = False,
           particles: int = 1000, n_jobs: int = 1, config=None):
     """Track every frame of ``observations`` with ``backend`` -> :class:`~sgprob.results.TrackingResult`.

@@ -316,6 +316,35 @@ def test_track_with_broken_observation_file(case, good, model, capsys, tmp_path)
     assert not (tmp_path / "r.npz").exists()
 
 
+@pytest.mark.parametrize("config, named", [
+    ("{not json", "not valid JSON"),
+    ('["damping_G"]', "JSON object"),
+    ('{"dampng_G": 0.5}', "dampng_G"),
+    ('{"damping_G": [0.5, 1.0, 1.0]}', "damping_G"),
+    ('{"history": "kalman"}', "history"),
+])
+def test_track_with_a_bad_config(config, named, good, model, capsys, tmp_path):
+    files, _ = good
+    code, out, err = run(capsys, "track", "--model", model, "--observations", files["obs"], "--config", config,
+                         "--out", tmp_path / "r.npz", "--quiet")
+    assert_one_line_error(code, out, err)
+    assert named in err
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_track_config_reaches_the_backend(good, model, capsys, tmp_path):
+    from sgprob.inference.map import MapConfig
+    from sgprob.inference.pose_mcmc import McmcConfig
+    from sgprob.tracking import backend_config
+
+    files, _ = good
+    assert run(capsys, "track", "--model", model, "--observations", files["obs"], "--config",
+               '{"damping_G": [0.5, 1.0]}', "--out", tmp_path / "r.npz", "--quiet")[0] == 0
+    assert backend_config("map", '{"damping_G": [0.5, 1.0]}') == MapConfig(damping_G=(0.5, 1.0))
+    nested = backend_config("mcmc", {"min_ess": 200, "map_config": {"sigma_px": 2.0}}, lag=2)
+    assert nested == McmcConfig(min_ess=200, lag=2, map_config=MapConfig(sigma_px=2.0))
+
+
 # ----------------------------------------------------------------------------- result / truth NPZ (evaluate)
 def _npz_bytes(tmp_path, **arrays):
     path = tmp_path / "tmp_member.npz"
