@@ -132,6 +132,15 @@ def test_log_transition_is_the_dynamics_density(golf):
     np.testing.assert_allclose(log_transition(new, ancestors), expected, rtol=1e-10)
 
 
+def test_root_damping_and_noise_per_translation_and_rotation(golf):
+    bundle, obs, _ = golf
+    model = pp.init(bundle, obs, config=config(damping_G=(0.5, 1.0), sigma_G=(0.02, 0.04))).model
+    np.testing.assert_array_equal(model.damping[:6], [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(model.sigma[:6], [0.02, 0.02, 0.02, 0.04, 0.04, 0.04])
+    with pytest.raises(InputError, match="damping_G"):
+        pp.init(bundle, obs, config=config(damping_G=(0.5, 1.0, 1.0)))
+
+
 def test_resample_move_restores_particle_diversity(golf):
     """Without the move a resampled set holds copies of a few ancestors; with it most particles differ,
     and the filter is still reproducible from its seed."""

@@ -64,7 +64,7 @@ from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout, Reparametrized
 
 __all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
-           "laplace_state_moments", "step", "track"]
+           "laplace_state_moments", "per_root_channel", "step", "track"]
 
 
 @dataclass(frozen=True)
@@ -306,8 +306,8 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     params = frame_layout(D, q)
     train_x = (np.asarray(prior.infer_latent(train_y), dtype=float) if use_prior
                else np.zeros((len(train_y), 0)))
-    sigma_G = _per_root_channel(config.sigma_G, "sigma_G")
-    damping_G = _per_root_channel(config.damping_G, "damping_G")
+    sigma_G = per_root_channel(config.sigma_G, "sigma_G")
+    damping_G = per_root_channel(config.damping_G, "damping_G")
     sigma_y = np.maximum(config.sigma_y_fraction * train_y.std(axis=0), config.sigma_y_floor)
     coords = DeltaCoordinates(prior, params) if (use_prior and config.reparametrize) else None
     # The image term without observations: each frame's is a copy sharing its kinematics.
@@ -319,7 +319,7 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     return MapState(model)
 
 
-def _per_root_channel(value, name: str) -> np.ndarray:
+def per_root_channel(value, name: str) -> np.ndarray:
     """``(6,)`` values for the root channels (translations first) from one number or a pair
     ``(translation, rotation)`` of the config."""
     try:

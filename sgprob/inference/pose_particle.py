@@ -69,7 +69,8 @@ class PFConfig:
     """Tuning of the particle filter (defaults are the ones benchmarked in ``docs/particle.md``).
 
     n_particles: particles N. sigma_px: keypoint noise (pixels); robust: Student-t ν or None.
-    sigma_G: dynamics noise of the root per frame, ``(metres, radians)``; damping_G: velocity damping κ_G.
+    sigma_G: dynamics noise of the root per frame, ``(metres, radians)``; damping_G: velocity damping κ_G, one
+        value or a pair ``(translation, rotation)``.
     sigma_x_fraction: latent dynamics noise per frame as a fraction of the training latents' standard
         deviation (per latent dimension); damping_x: κ_x.
     latent_jump: probability ε that a particle's latent jumps to a draw from the training latents'
@@ -103,7 +104,7 @@ class PFConfig:
     sigma_px: float = 3.0
     robust: float | None = None
     sigma_G: tuple[float, float] = (0.02, 0.03)
-    damping_G: float = 0.5
+    damping_G: float | tuple[float, float] = 0.5
     sigma_x_fraction: float = 0.1
     damping_x: float = 0.5
     latent_jump: float = 0.1
@@ -219,17 +220,18 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
     prior = mm.prior
     q = prior.latent_dim if prior is not None else 0
     params = frame_layout(D, q)
-    sG = np.r_[np.full(3, config.sigma_G[0]), np.full(3, config.sigma_G[1])]
+    sG = map_backend.per_root_channel(config.sigma_G, "sigma_G")
+    kappa_G = map_backend.per_root_channel(config.damping_G, "damping_G")
     if prior is not None:
         s_pose = np.full(D, config.sigma_delta)
         s_x = config.sigma_x_fraction * np.asarray(prior.X, dtype=float).std(axis=0)
-        kappa = np.r_[np.full(6, config.damping_G), np.zeros(D), np.full(q, config.damping_x)]
+        kappa = np.r_[kappa_G, np.zeros(D), np.full(q, config.damping_x)]
     else:
         s_pose = np.maximum(config.sigma_y_fraction * mm.train_y.std(axis=0), config.sigma_y_floor)
         s_x = np.zeros(0)
-        kappa = np.r_[np.full(6, config.damping_G), np.ones(D)]
+        kappa = np.r_[kappa_G, np.ones(D)]
     sigma = np.r_[sG, s_pose, s_x]
-    init_sigma = np.r_[np.full(3, config.init_sigma_G[0]), np.full(3, config.init_sigma_G[1])]
+    init_sigma = map_backend.per_root_channel(config.init_sigma_G, "init_sigma_G")
     model = PFModel(mm.skeleton, mm.layout, mm.camera, mm.keypoint_indices, prior, params, sigma, kappa,
                     mm.root_init, init_sigma, config, mm.train_y.mean(axis=0))
     model.joint_channels = _joint_channel_map(model)
