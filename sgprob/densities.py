@@ -36,6 +36,7 @@ __all__ = [
     "SecondOrderDynamics",
     "dynamics_sigmas",
     "frame_layout",
+    "per_root_channel",
 ]
 
 
@@ -568,6 +569,16 @@ class ReprojectionLikelihood:
         return self.uv - self.camera.project(self._positions.positions(self.channels(theta[None]))[0])
 
 
+def per_root_channel(value, name: str) -> np.ndarray:
+    """``(6,)`` values for the root channels (translations first) from one number or a pair
+    ``(translation, rotation)``; ``name`` names the setting in the error."""
+    try:
+        pair = np.broadcast_to(np.asarray(value, dtype=float), (2,))
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or a pair (translation, rotation), got {value!r}") from None
+    return np.repeat(pair, 3)
+
+
 def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01), floor_y: float = 0.01):
     """Dynamics noise standard deviations from a training motion's second differences.
 
@@ -586,7 +597,7 @@ def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01),
     if len(G) < 3:
         raise InputError("at least 3 frames are needed for second differences")
     rms = lambda a: np.sqrt(np.mean(np.diff(a, n=2, axis=0) ** 2, axis=0))
-    floor = np.r_[np.full(3, floor_G[0]), np.full(3, floor_G[1])]
+    floor = per_root_channel(floor_G, "floor_G")
     return np.maximum(scale * rms(G), floor), np.maximum(scale * rms(y), floor_y)
 
 

@@ -58,13 +58,14 @@ from sgprob.densities import (
     ReprojectionLikelihood,
     SecondOrderDynamics,
     frame_layout,
+    per_root_channel,
 )
 from sgprob.errors import InputError
 from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout, Reparametrized
 
 __all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
-           "laplace_state_moments", "per_root_channel", "step", "track"]
+           "laplace_state_moments", "step", "track"]
 
 
 @dataclass(frozen=True)
@@ -306,8 +307,8 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     params = frame_layout(D, q)
     train_x = (np.asarray(prior.infer_latent(train_y), dtype=float) if use_prior
                else np.zeros((len(train_y), 0)))
-    sigma_G = per_root_channel(config.sigma_G, "sigma_G")
-    damping_G = per_root_channel(config.damping_G, "damping_G")
+    sigma_G = per_root_channel(config.sigma_G, "config.sigma_G")
+    damping_G = per_root_channel(config.damping_G, "config.damping_G")
     sigma_y = np.maximum(config.sigma_y_fraction * train_y.std(axis=0), config.sigma_y_floor)
     coords = DeltaCoordinates(prior, params) if (use_prior and config.reparametrize) else None
     # The image term without observations: each frame's is a copy sharing its kinematics.
@@ -317,16 +318,6 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
                      sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, coords, likelihood)
     return MapState(model)
-
-
-def per_root_channel(value, name: str) -> np.ndarray:
-    """``(6,)`` values for the root channels (translations first) from one number or a pair
-    ``(translation, rotation)`` of the config."""
-    try:
-        pair = np.broadcast_to(np.asarray(value, dtype=float), (2,))
-    except (TypeError, ValueError):
-        raise InputError(f"config.{name} must be a number or a pair (translation, rotation), got {value!r}") from None
-    return np.repeat(pair, 3)
 
 
 # ---------------------------------------------------------------------------- optimisation

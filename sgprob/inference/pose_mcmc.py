@@ -47,7 +47,12 @@ from scipy.optimize import minimize
 from scipy.special import logsumexp
 
 from sgprob.blas import single_blas_thread
-from sgprob.densities import FramePosterior, PosePrior, ReprojectionLikelihood
+from sgprob.densities import (
+    FramePosterior,
+    PosePrior,
+    ReprojectionLikelihood,
+    per_root_channel,
+)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
@@ -917,7 +922,7 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     kidx = np.array([skeleton.index(k) for k in keypoints])
     q, D = prior.latent_dim, prior.pose_dim
     params = ParameterLayout([("G", 6), ("y", D), ("x", q)])
-    sd_G = np.r_[np.full(3, root_sd[0]), np.full(3, root_sd[1])]
+    sd_G = per_root_channel(root_sd, "root_sd")
     train_x = np.asarray(prior.infer_latent(train_y), dtype=float)
     if latent not in ("isotropic", "training"):
         raise InputError(f"latent must be 'isotropic' or 'training', got {latent!r}")

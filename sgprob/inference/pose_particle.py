@@ -54,7 +54,12 @@ import numpy as np
 from scipy.special import logsumexp
 
 from sgprob.blas import single_blas_thread
-from sgprob.densities import PosePrior, ReprojectionLikelihood, frame_layout
+from sgprob.densities import (
+    PosePrior,
+    ReprojectionLikelihood,
+    frame_layout,
+    per_root_channel,
+)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import particle
@@ -220,8 +225,8 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
     prior = mm.prior
     q = prior.latent_dim if prior is not None else 0
     params = frame_layout(D, q)
-    sG = map_backend.per_root_channel(config.sigma_G, "sigma_G")
-    kappa_G = map_backend.per_root_channel(config.damping_G, "damping_G")
+    sG = per_root_channel(config.sigma_G, "config.sigma_G")
+    kappa_G = per_root_channel(config.damping_G, "config.damping_G")
     if prior is not None:
         s_pose = np.full(D, config.sigma_delta)
         s_x = config.sigma_x_fraction * np.asarray(prior.X, dtype=float).std(axis=0)
@@ -231,7 +236,7 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
         s_x = np.zeros(0)
         kappa = np.r_[kappa_G, np.ones(D)]
     sigma = np.r_[sG, s_pose, s_x]
-    init_sigma = map_backend.per_root_channel(config.init_sigma_G, "init_sigma_G")
+    init_sigma = per_root_channel(config.init_sigma_G, "config.init_sigma_G")
     model = PFModel(mm.skeleton, mm.layout, mm.camera, mm.keypoint_indices, prior, params, sigma, kappa,
                     mm.root_init, init_sigma, config, mm.train_y.mean(axis=0))
     model.joint_channels = _joint_channel_map(model)
