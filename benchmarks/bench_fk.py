@@ -17,7 +17,13 @@ import timeit
 import numpy as np
 
 from sgprob.data import find_trial
+from sgprob.densities import (
+    ReprojectionLikelihood,
+    _ColumnKinematics,
+    _KeypointKinematics,
+)
 from sgprob.mocap import read_amc, read_asf
+from sgprob.observations import PAPER_KEYPOINTS
 
 
 def bench(fn, repeats: int, number: int, timer=time.perf_counter) -> tuple[float, float]:
@@ -55,6 +61,25 @@ def main() -> None:
         print(f"{label:34s} wall median {med * 1e3:8.3f} ms  min {best * 1e3:8.3f} ms   cpu median {cpu * 1e3:8.3f} ms")
     med, _ = bench(lambda: sk.forward(channels), args.repeats, 1)
     print(f"forward target <= 20 ms: {'met' if med <= 0.020 else 'NOT met'} ({med * 1e3:.2f} ms)")
+    keypoint_batches(sk, channels, args.repeats)
+
+
+def keypoint_batches(sk, channels, repeats: int) -> None:
+    """The image term's keypoint positions (the walk's 9 keypoints) by both kinematics, per batch size:
+    where the stacked 3x3 products stop being cheaper than the column updates
+    (``ReprojectionLikelihood._SMALL_BATCH``)."""
+    keypoints = [sk.index(name) for name in PAPER_KEYPOINTS["walk"]]
+    column = _ColumnKinematics(sk, keypoints)
+    stacked = _KeypointKinematics(sk, keypoints, np.arange(sk.n_channels))
+    print(f"keypoint positions, {len(keypoints)} keypoints (small-batch threshold "
+          f"{ReprojectionLikelihood._SMALL_BATCH}): median ms per call")
+    for batch in (1, 16, 32, 64, 1024):
+        ch = channels[:batch]
+        number = max(1, 2000 // batch)
+        t_column, _ = bench(lambda ch=ch: column.positions(ch), repeats, number)
+        t_stacked, _ = bench(lambda ch=ch: stacked.positions(ch), repeats, number)
+        print(f"  B = {batch:5d}: columns {t_column * 1e3:7.3f}  stacked {t_stacked * 1e3:7.3f}  "
+              f"stacked / columns {t_stacked / t_column:5.2f}")
 
 
 if __name__ == "__main__":

@@ -268,8 +268,9 @@ class _KeypointKinematics:
         self._axis_gather = (9 * self._joint_range[:, None] + 3 * np.arange(3)[None, :])[None] \
             + self.slot_axis.T[:, :, None]                                            # (S, n_j, 3)
 
-    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
+    def _world(self, ch: np.ndarray, axes: bool):
+        """World rotations ``(B, n_j + 1, 3, 3)`` (the last an identity), joint positions ``(B, n_j, 3)``
+        and, with ``axes``, each rotation slot's axis in its joint's partial frame ``(B, n_j, S, 3)``."""
         B, n_j = ch.shape[0], len(self.parent)
         padded = np.zeros((B, self.n_channels + 1))
         padded[:, :-1] = ch
@@ -278,11 +279,13 @@ class _KeypointKinematics:
         elem = self._eye + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
         # Partial products C R_1 … R_s: column a_{s+1} of the s-th is the local axis of slot s+1.
         n_slots = elem.shape[2]
-        local_axes = np.empty((B, n_j, n_slots, 3))
-        local_axes[:, :, 0] = self._axes0
+        local_axes = np.empty((B, n_j, n_slots, 3)) if axes else None
+        if axes:
+            local_axes[:, :, 0] = self._axes0
         partial = self.pre @ elem[:, :, 0]
         for slot in range(1, n_slots):
-            local_axes[:, :, slot] = partial.reshape(B, -1)[:, self._axis_gather[slot]]
+            if axes:
+                local_axes[:, :, slot] = partial.reshape(B, -1)[:, self._axis_gather[slot]]
             partial = partial @ elem[:, :, slot]
         vec = np.empty((B, n_j, 3))
         vec[:] = self.offsets
@@ -294,6 +297,17 @@ class _KeypointKinematics:
         for anc in self._jumps:
             rot = rot[:, anc] @ rot
         pos = self._ancestry @ (rot[:, self._frame] @ vec[..., None])[..., 0]         # (B, n_j, 3)
+        return rot, pos, local_axes
+
+    def positions(self, ch: np.ndarray) -> np.ndarray:
+        """ch (B, C) -> keypoint positions (B, K, 3); for small B cheaper than :class:`_ColumnKinematics`
+        (fewer numpy calls), for large B dearer (stacked 3x3 products)."""
+        return self._world(ch, axes=False)[1][:, self.key_local]
+
+    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
+        rot, pos, local_axes = self._world(ch, axes=True)
+        B = ch.shape[0]
         key_pos = pos[:, self.key_local]
         jac = np.zeros((B, len(self.key_local), 3, self.n_out))
         if len(self.rot_cols):
@@ -422,6 +436,9 @@ class ReprojectionLikelihood:
         the :class:`ParameterLayout` of θ (default: ``[G, y]`` with no latent block).
     """
 
+    # Batches up to this size take _KeypointKinematics.positions, larger ones _ColumnKinematics.
+    _SMALL_BATCH: ClassVar[int] = 32
+
     def __init__(self, skeleton, layout, camera, keypoint_indices, uv, confidence, sigma: float = 3.0,
                  robust: float | None = None, params: ParameterLayout | None = None):
         n_pose = len(layout.pose_names)
@@ -508,6 +525,13 @@ class ReprojectionLikelihood:
         value = -self.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))
         return value, self.confidence * (nu + 2) / (2 * (nu * s2 + sq))
 
+    def _keypoint_positions(self, channels) -> np.ndarray:
+        """``(B, K, 3)`` from ``(B, C)`` channels, by whichever kinematics is cheaper at this B: at 16
+        walkers the stacked products cost 0.4x the column updates, at 64 1.1-1.7x (walk, golf;
+        ``benchmarks/bench_fk.py``)."""
+        kinematics = self._kin if len(channels) <= self._SMALL_BATCH else self._positions
+        return kinematics.positions(channels)
+
     def logp(self, theta) -> float:
         return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
 
@@ -515,7 +539,7 @@ class ReprojectionLikelihood:
         thetas = _as_thetas(thetas, self.dim)
         if self.n_visible == 0:
             return np.zeros(len(thetas))
-        residual = self.uv - self.camera.project(self._positions.positions(self.channels(thetas)))
+        residual = self.uv - self.camera.project(self._keypoint_positions(self.channels(thetas)))
         value, _ = self._weights(np.sum(residual ** 2, axis=-1))
         return value.sum(axis=-1)
 
@@ -566,7 +590,7 @@ class ReprojectionLikelihood:
         theta = _as_theta(theta, self.dim)
         if self.n_visible == 0:
             return np.zeros((0, 2))
-        return self.uv - self.camera.project(self._positions.positions(self.channels(theta[None]))[0])
+        return self.uv - self.camera.project(self._keypoint_positions(self.channels(theta[None]))[0])
 
 
 def per_root_channel(value, name: str) -> np.ndarray:

@@ -66,6 +66,7 @@ def test_keypoint_kinematics_match_the_skeleton(scene):
     np.testing.assert_allclose(positions, ref_positions[:, kidx], atol=1e-12)
     np.testing.assert_allclose(jac, ref_jac[:, kidx][..., chan], atol=1e-12)
     np.testing.assert_allclose(_ColumnKinematics(skeleton, kidx).positions(ch), positions, atol=1e-12)
+    np.testing.assert_allclose(kin.positions(ch), positions, atol=1e-12)
 
 
 def test_reprojection_is_zero_at_truth_and_matches_hand_value(scene):
@@ -98,6 +99,10 @@ def test_reprojection_gradient_and_batch(scene, robust):
     assert np.all(lik.logp_and_grad(theta)[1][params.slices["x"]] == 0)
     thetas = np.array([_theta(layout, channels, t, latent=[0.0, 0.0]) for t in range(0, 12, 3)])
     assert check_batch_consistency(lik, thetas) < 1e-9
+    # A batch past _SMALL_BATCH takes the other kinematics; single points the small-batch one.
+    large = np.repeat(thetas, 10, axis=0) + 0.05 * rng.standard_normal((40, lik.dim))
+    assert len(large) > lik._SMALL_BATCH
+    assert check_batch_consistency(lik, large) < 1e-9
     values, grads = lik.logp_and_grad_batch(thetas)
     for b, th in enumerate(thetas):
         v, g = lik.logp_and_grad(th)

@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from sgprob.densities import FramePosterior, PosePrior, _ColumnKinematics
+from sgprob.densities import (
+    FramePosterior,
+    PosePrior,
+    _ColumnKinematics,
+    _KeypointKinematics,
+)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
@@ -71,6 +76,8 @@ def test_fast_kinematics_with_pre_rotations_and_translations(motion):
     ch = motion.channels[:30] + 0.1 * rng.standard_normal(motion.channels[:30].shape)
     kin = _ColumnKinematics(skel, idx)
     np.testing.assert_allclose(kin.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
+    small = _KeypointKinematics(skel, idx, np.arange(skel.n_channels))
+    np.testing.assert_allclose(small.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
 
 
 def test_delta_density_jacobian_and_gradient(frame):

@@ -291,6 +291,22 @@ class _Sampler(emcee.EnsembleSampler):
     def rng_state(self) -> tuple:
         return self._random.get_state()
 
+    def compute_log_prob(self, coords):
+        """emcee's checks and call, without its Python loop over the batch's values.
+
+        With ``vectorize=True`` emcee turns the returned array into scalars one by one (``_scalar`` per
+        value, looking for blobs): ~1.5 ms for the 1024 proposals of an independence block, 15 % of their
+        evaluation. Our densities return ``(B,)`` floats and no blobs.
+        """
+        if not self.vectorize:
+            return super().compute_log_prob(coords)
+        if not np.all(np.isfinite(coords)):
+            raise ValueError("At least one parameter value was infinite or NaN")
+        log_prob = np.asarray(self.log_prob_fn(coords), dtype=float)
+        if log_prob.shape != coords.shape[:1]:
+            raise InputError(f"logp_batch returned shape {log_prob.shape} for {coords.shape[0]} points")
+        return log_prob, None
+
 
 def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> _Sampler:
     n = _check_density(density)
