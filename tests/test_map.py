@@ -153,17 +153,20 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     assert posterior.logp(lbfgs) == pytest.approx(value, abs=0.05) and evals < lbfgs_evals
     # The wide search runs only when the local search ends doubt_margin below the reference.
     never = replace(state, model=replace(model, config=replace(FAST, doubt_margin=np.inf)))
-    always = replace(state, model=replace(model, config=replace(FAST, doubt_margin=-np.inf)))
+    always = replace(state, model=replace(model, config=replace(FAST, doubt_margin=-np.inf, n_starts=3)))
     quick = map_backend.step(never, obs.uv[3], obs.confidence[3])
     wide = map_backend.step(always, obs.uv[3], obs.confidence[3])
     assert wide.n_evaluations - state.n_evaluations > quick.n_evaluations - state.n_evaluations
     assert wide.estimate.log_posterior >= quick.estimate.log_posterior - 1e-9
     assert quick.reference_logp is not None
-    # Every start of the wide search ends with the local search on the posterior: a stationary point.
-    theta, value, _ = map_backend._wide_start(model, posterior, start)
-    _, grad, curv = posterior.logp_grad_and_curvature(theta)
-    assert value == pytest.approx(posterior.logp(theta))
-    assert grad @ np.linalg.solve(curv, grad) < 2 * model.config.local_tol
+    # The wide search keeps the best end point of the local searches from the n_starts best-ranked starts,
+    # the first of which the local search has already run.
+    wide_model = replace(model, config=replace(FAST, n_starts=3))
+    ranked = np.array([start, state.history[-1], state.history[-2], start])
+    ends = [map_backend._local_search(wide_model, posterior, r) for r in ranked[:3]]
+    best, best_value, n = map_backend._best_of(wide_model, posterior, ranked, ends[0][:2])
+    assert best_value == max(e[1] for e in ends) and best_value == pytest.approx(posterior.logp(best))
+    assert n == ends[1][2] + ends[2][2]
 
 
 def test_last_prediction_is_shared_and_read_only(walk, walk_obs):

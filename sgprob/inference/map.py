@@ -19,12 +19,8 @@ The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + Second
 3. **local search**: Levenberg-Marquardt from the best start with the Gauss-Newton curvature of the
    posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~10-20 evaluations;
 4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
-   average of the previous frames' log posteriors), the **wide search** runs: from each of the best
-   ``n_starts`` starts a continuation in the prior weight (``prior_weights``, ending at 1) - L-BFGS
-   in the coordinates ``φ = [G, δ, x]``, ``y = f(x) + σ(x) δ / W`` (the prior becomes
-   ``|δ|²/2 + …``, unit-scaled) with the prior relaxed, so that the image can pull the pose across
-   the prior's ridges, then the local search on the posterior itself - and the best of all end
-   points is kept.
+   average of the previous frames' log posteriors), the **wide search** runs: the local search from
+   each of the next best-ranked starts (``n_starts`` in all), and the best end point is kept.
 
 On the benchmark the local search ends where the wide search does on every frame that passes the
 test; the wide search matters in the fast golf downswing, where the constant-velocity prediction is
@@ -32,7 +28,10 @@ far off and the posterior drops by tens of nats (docs/tracking.md has the counts
 
 Frames 0 and 1 have no (or only a first-order) dynamics: every training pose is fitted to the image
 by adjusting the root only (starting from the observation file's ``init`` root pose, or from frame 0),
-and the best few are optimised in full by the wide search. Frames where every keypoint is missing are
+and the best few are optimised in full by a continuation in the prior weight (``prior_weights``, ending
+at 1): L-BFGS in the coordinates ``φ = [G, δ, x]``, ``y = f(x) + σ(x) δ / W`` (the prior becomes
+``|δ|²/2 + …``, unit-scaled), first with the prior relaxed so that the image can pull the pose across
+the prior's ridges. Frames where every keypoint is missing are
 predicted from the dynamics (pulled onto the prior by the local search) and flagged in
 ``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
 dynamics prediction.
@@ -80,15 +79,14 @@ class MapConfig:
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
         ``damping_G`` is one value for the six root channels or a pair ``(translation, rotation)``.
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
-        by the wide search (the best-ranked ones).
-    prior_weights: continuation schedule of the prior weight (the searches of frames 0-1 and the wide
-        search); it must end at 1, the posterior itself.
-    reparametrize: the wide search's L-BFGS optimises ``[G, δ, x]`` (True) or ``[G, y, x]`` (False).
+        by the wide search (the best-ranked ones, the local search's included).
+    prior_weights: continuation schedule of the prior weight (the search of frames 0-1); it must end
+        at 1, the posterior itself.
+    reparametrize: that continuation's L-BFGS optimises ``[G, δ, x]`` (True) or ``[G, y, x]`` (False).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
     maxiter: L-BFGS iterations per stage of the search of frames 0 and 1, and per frame without a
-        prior. wide_maxiter: L-BFGS iterations per relaxed stage of the wide search (frames ≥ 2).
-        init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
+        prior. init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
         from the root-only fits of frames 0 and 1.
     local_maxiter, local_tol: Levenberg-Marquardt steps of the local search, and its stopping gain
         (nats predicted by the quadratic model).
@@ -117,7 +115,6 @@ class MapConfig:
     reparametrize: bool = True
     variance_weight: float = 0.5
     maxiter: int = 60
-    wide_maxiter: int = 30
     init_root_iters: int = 40
     init_candidates: int = 3
     local_maxiter: int = 50
@@ -460,29 +457,19 @@ def _continuation(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     return theta, float(posterior.logp(theta)), evals
 
 
-def _wide_start(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
-    """One start of the wide search (frames ≥ 2, with a prior) -> ``(θ, logp(θ), evaluations)``.
+def _best_of(model: MapModel, posterior: FramePosterior, ranked: np.ndarray, local: tuple[np.ndarray, float]
+             ) -> tuple[np.ndarray, float, int]:
+    """The wide search: the local search from each of the next best-ranked starts, ``ranked[1:n_starts]``
+    (``local = (θ, logp)`` is its result from ``ranked[0]``) -> the best ``(θ, logp(θ), evaluations)``.
 
-    L-BFGS (in φ) at each relaxed prior weight of ``prior_weights`` (``wide_maxiter`` iterations), then
-    the local search on the posterior itself. L-BFGS is the explorer (with the prior relaxed the image
-    pulls the pose across the prior's ridges); as the weight-1 stage it used to run all of its 60
-    iterations without converging, where Levenberg-Marquardt converges in ~15 evaluations
-    (docs/tracking.md, "Second speed pass").
+    Diverse starts are what recovers a doubtful frame, not a relaxed prior: an L-BFGS stage at prior
+    weight 0.1 before each of these searches (the previous wide search) reached the same end points
+    at 2-4x the evaluations (docs/tracking.md, "Third speed pass").
     """
-    cfg = model.config
-    theta, evals = theta0, 0
-    for w in cfg.prior_weights[:-1]:
-        theta, n = _lbfgs(model, posterior.with_prior_weight(w), theta, cfg.wide_maxiter)
-        evals += n
-    theta, value, n = _local_search(model, posterior, theta)
-    return theta, value, evals + n
-
-
-def _best_of(model: MapModel, posterior: FramePosterior, ranked: np.ndarray) -> tuple[np.ndarray, float, int]:
-    """Optimise the best ``n_starts`` of ``ranked (S, dim)`` (starts, best first), keep the best result."""
-    best, best_value, evals = ranked[0], -np.inf, 0
-    for start in ranked[: model.config.n_starts]:
-        theta, value, n = _wide_start(model, posterior, start)
+    best, best_value = local[0], local[1] if np.isfinite(local[1]) else -np.inf
+    evals = 0
+    for start in ranked[1: model.config.n_starts]:
+        theta, value, n = _local_search(model, posterior, start)
         evals += n
         if value > best_value:
             best, best_value = theta, value
@@ -502,10 +489,8 @@ def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, refe
     theta, value, evals = _local_search(model, posterior, ranked[0])
     doubtful = reference is not None and not value >= reference - model.config.doubt_margin
     if doubtful:
-        wide, wide_value, n = _best_of(model, posterior, ranked)
+        theta, value, n = _best_of(model, posterior, ranked, (theta, value))
         evals += n
-        if wide_value > value:
-            theta, value = wide, wide_value
     return theta, value, evals, doubtful
 
 
@@ -550,7 +535,9 @@ def _latent_starts(model: MapModel, G_hat, y_hat, history) -> np.ndarray:
     sl_x = model.params.slices["x"]
     x1, x2 = history[-1][sl_x], history[-2][sl_x]
     prior = model.prior
-    starts = [_pack(model, G_hat, y_hat, prior.infer_latent(y_hat)), _pack(model, G_hat, y_hat, x1)]
+    # One start for x̂ (the nearest training pose's latent): the joint search refines it, and three starts
+    # cost 1.5x as much for the same tracks (docs/tracking.md, "Third speed pass").
+    starts = [_pack(model, G_hat, y_hat, prior.infer_latent(y_hat, n_starts=1)), _pack(model, G_hat, y_hat, x1)]
     d2 = np.sum((model.train_x - x1) ** 2, axis=1)
     lat = np.vstack([2 * x1 - x2, model.train_x[np.argsort(d2)[: model.config.n_neighbours]]])
     mean, _ = prior.predict(lat)
