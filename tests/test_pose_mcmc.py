@@ -244,6 +244,54 @@ def test_mixture_proposal_finds_the_second_mode_and_samples_both():
     np.testing.assert_allclose(components[1][2] - components[0][2], np.log(0.7 / 0.3), atol=0.02)
 
 
+class _FarModes(_TwoModes):
+    """The same mixture with the major mode 40 standard deviations away: no draw of a t proposal on the
+    minor mode comes near it."""
+
+    means = np.array([[0.0, 0.0, 0.0, 0.0], [24.0, 0.5, -1.0, 0.0]])
+
+
+def test_mixture_proposal_searches_from_candidates_for_modes_its_rounds_cannot_reach():
+    from scipy.optimize import minimize
+
+    from sgprob.logdensity import Reparametrized
+
+    target = _FarModes()
+    center = target.means[0]
+    _, scale = pm.laplace(target, center)
+    white = Reparametrized.affine(target, center, scale)
+
+    def refine(phi):
+        return minimize(lambda t: -target.logp(t), phi, method="BFGS").x
+
+    alone, _, _ = pm.mixture_proposal(target, white, scale, pm.McmcConfig(), np.random.default_rng(0), refine)
+    assert len(alone) == 1
+    # Candidates: one in the minor mode's basin (its mode is there already), one near the major mode, one far off.
+    candidates = np.array([[0.5, 0.0, 0.0, 0.0], [22.0, 0.0, 0.0, 0.0], [-60.0, 0.0, 0.0, 0.0]])
+    config = pm.McmcConfig(latent_modes=1)
+    components, _, log_w = pm.mixture_proposal(target, white, scale, config, np.random.default_rng(0), refine,
+                                               candidates)
+    assert len(components) == 2 and np.all(np.isfinite(log_w))
+    np.testing.assert_allclose(white.to_theta(components[1][0]), target.means[1], atol=1e-3)
+    np.testing.assert_allclose(components[1][2] - components[0][2], np.log(0.7 / 0.3), atol=0.02)
+    # Off by default: the same candidates are not searched.
+    default, _, _ = pm.mixture_proposal(target, white, scale, pm.McmcConfig(), np.random.default_rng(0), refine,
+                                        candidates)
+    assert len(default) == 1
+    with pytest.raises(InputError, match="latent_modes"):
+        pm.McmcConfig(latent_modes=-1)
+
+
+def test_latent_candidates(frame):
+    model = frame[0]
+    phi = np.arange(model.params.size, dtype=float)
+    out = pm.latent_candidates(phi, model.prior, model.params, np.random.default_rng(0), n_draws=5)
+    sl = model.params.slices
+    assert out.shape == (len(model.prior.X) + 5, model.params.size)
+    np.testing.assert_array_equal(out[: len(model.prior.X), sl["x"]], model.prior.X)
+    assert np.all(out[:, sl["y"]] == 0) and np.all(out[:, sl["G"]] == phi[sl["G"]])
+
+
 @pytest.mark.parametrize("moves", ["independence", "mixture"])
 def test_independence_move_samples_a_gaussian(moves):
     """The move alone (proposal twice as wide as the target, heavy-tailed) and mixed with the

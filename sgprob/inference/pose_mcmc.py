@@ -104,6 +104,11 @@ class McmcConfig:
     proposal_components, proposal_draws, mode_separation: at most this many t's in the proposal, this
         many importance draws per round of :func:`mixture_proposal`, and the distance (whitened units)
         below which a mode found counts as one already there.
+    latent_modes: opt-in (0: off): before those rounds, search for up to this many further modes from
+        :func:`latent_candidates` (the training latents and draws of ``N(0, I)``, each with its pose f(x)) and add
+        them to the proposal. For posteriors whose latent is weakly identified - eq. 5's ``N(0, I)`` latent far
+        from the training latents - where the chain otherwise keeps to the latent mode it starts in
+        (``docs/uncertainty.md``, "Calibration").
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that reaches ``max_steps`` without meeting
@@ -130,6 +135,7 @@ class McmcConfig:
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
     proposal_components: int = 4
+    latent_modes: int = 0
     proposal_draws: int = 1024
     mode_separation: float = 1.0
     block_steps: int = 64
@@ -157,6 +163,8 @@ class McmcConfig:
         if int(self.lag) < 0 or (int(self.lag) > 0 and self.history != "gaussian"):
             raise InputError(f"lag must be >= 0, and > 0 only with history='gaussian'; got {self.lag} with "
                              f"history={self.history!r}")
+        if int(self.latent_modes) < 0:
+            raise InputError(f"latent_modes must be >= 0, got {self.latent_modes}")
         if self.min_ess < 0 or self.ess_extension < 0:
             raise InputError(f"min_ess and ess_extension must be >= 0, got {self.min_ess} and {self.ess_extension}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
@@ -544,7 +552,7 @@ def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = (), com
     return moves
 
 
-def mixture_proposal(base, white: Reparametrized, scale, config: McmcConfig, rng, refine=None):
+def mixture_proposal(base, white: Reparametrized, scale, config: McmcConfig, rng, refine=None, candidates=None):
     """The independence proposal of :func:`sample_frame`: the Laplace t plus a t at further modes.
 
     ``base``: the density sampled (over φ); ``white``: its Laplace whitening ``φ = φ̂ + L u``
@@ -555,31 +563,58 @@ def mixture_proposal(base, white: Reparametrized, scale, config: McmcConfig, rng
     place stick there, since the independence move rarely proposes it - so the mode the search reaches
     from it becomes a new component (its own Laplace fit, and the Laplace evidence ``p(φ_c) |L_c|`` as
     its weight), unless it lies within ``config.mode_separation`` whitened units of an existing centre.
-    At most ``config.proposal_components`` components. Returns ``(move components, u (K, n), log
-    importance weights (K,))`` of the last round, whose importance resampling starts the walkers.
+    At most ``config.proposal_components`` components from these rounds. ``candidates (S, n)``: points
+    (in φ) searched from before the rounds, best-valued first, until ``config.latent_modes`` new modes are
+    found: modes the rounds cannot reach, since their draws all come from around the modes already known.
+    Returns ``(move components, u (K, n), log importance weights (K,))`` of the last round, whose
+    importance resampling starts the walkers.
     """
     n = white.dim
     L0 = np.asarray(scale, dtype=float)
     components = [(np.zeros(n), np.eye(n), 0.0)]
     log_evidence0 = float(base.logp(white.to_theta(np.zeros(n))))
+
+    def add_mode(phi) -> bool:
+        """Add the mode that ``refine`` reaches from φ as a component; False if one is already there."""
+        phi = refine(phi)
+        center = white.to_u(phi)
+        separation = min(np.linalg.norm(np.linalg.solve(b, center - a)) for a, b, _ in components)
+        if separation < config.mode_separation:
+            return False
+        try:
+            _, local = laplace(base, phi, config.hessian_step)
+        except InputError:
+            return False
+        log_det_ratio = np.linalg.slogdet(local)[1] - np.linalg.slogdet(L0)[1]
+        components.append((center, np.linalg.solve(L0, local), base.logp(phi) - log_evidence0 + log_det_ratio))
+        return True
+
+    found = 0
+    if refine is not None and candidates is not None and config.latent_modes > 0:
+        values = np.nan_to_num(base.logp_batch(candidates), nan=-np.inf)
+        # A few tries per mode wanted: neighbouring candidates often lead to the same mode.
+        for i in np.argsort(-values)[: 3 * config.latent_modes]:
+            if found == config.latent_modes or not np.isfinite(values[i]):
+                break
+            found += add_mode(candidates[i])
     while True:
         move = StudentIndependenceMove(config.proposal_df, config.proposal_scale, components=components)
         u = move.draw(rng, int(config.proposal_draws), n)
         log_p = white.logp_batch(u)
         log_w = np.where(np.isfinite(log_p), log_p - move.log_q(u), -np.inf)
-        if refine is None or len(components) >= config.proposal_components or not np.any(np.isfinite(log_w)):
+        if refine is None or len(components) >= config.proposal_components + found or not np.any(np.isfinite(log_w)) \
+                or not add_mode(white.to_theta(u[int(np.argmax(log_w))])):
             return components, u, log_w
-        phi = refine(white.to_theta(u[int(np.argmax(log_w))]))
-        center = white.to_u(phi)
-        separation = min(np.linalg.norm(np.linalg.solve(b, center - a)) for a, b, _ in components)
-        if separation < config.mode_separation:
-            return components, u, log_w
-        try:
-            _, local = laplace(base, phi, config.hessian_step)
-        except InputError:
-            return components, u, log_w
-        log_det_ratio = np.linalg.slogdet(local)[1] - np.linalg.slogdet(L0)[1]
-        components.append((center, np.linalg.solve(L0, local), base.logp(phi) - log_evidence0 + log_det_ratio))
+
+
+def latent_candidates(phi, prior, params: ParameterLayout, rng, n_draws: int = 64) -> np.ndarray:
+    """Starts ``(S, dim)`` of :func:`mixture_proposal`'s latent mode search: φ with its latent replaced by each
+    training latent and by ``n_draws`` draws of eq. 5's ``N(0, I)``, and δ = 0 (the pose f(x)), its root kept."""
+    latents = np.vstack([np.asarray(prior.X, dtype=float), rng.standard_normal((n_draws, prior.latent_dim))])
+    out = np.repeat(np.asarray(phi, dtype=float)[None], len(latents), axis=0)
+    out[:, params.slices["x"]] = latents
+    out[:, params.slices["y"]] = 0.0
+    return out
 
 
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
@@ -613,7 +648,9 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     phi0 = refine(base.to_u(theta_start) if prior is not None else as_theta(theta_start, posterior.dim))
     _, scale = laplace(base, phi0, config.hessian_step)
     white = Reparametrized.affine(base, phi0, scale)
-    components, draws, log_w = mixture_proposal(base, white, scale, config, rng, refine)
+    candidates = latent_candidates(phi0, prior, params, rng) if prior is not None and config.latent_modes > 0 \
+        else None
+    components, draws, log_w = mixture_proposal(base, white, scale, config, rng, refine, candidates)
     if not np.any(np.isfinite(log_w)):
         raise InputError("the log density is not finite at any of the proposal's draws around the mode")
     weights = np.exp(log_w - logsumexp(log_w))
