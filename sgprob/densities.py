@@ -279,8 +279,9 @@ class _KeypointKinematics:
         elem = self._eye + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
         # Partial products C R_1 … R_s: column a_{s+1} of the s-th is the local axis of slot s+1.
         n_slots = elem.shape[2]
-        local_axes = np.empty((B, n_j, n_slots, 3)) if axes else None
+        local_axes = None
         if axes:
+            local_axes = np.empty((B, n_j, n_slots, 3))
             local_axes[:, :, 0] = self._axes0
         partial = self.pre @ elem[:, :, 0]
         for slot in range(1, n_slots):

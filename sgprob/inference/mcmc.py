@@ -295,8 +295,8 @@ class _Sampler(emcee.EnsembleSampler):
         """emcee's checks and call, without its Python loop over the batch's values.
 
         With ``vectorize=True`` emcee turns the returned array into scalars one by one (``_scalar`` per
-        value, looking for blobs): ~1.5 ms for the 1024 proposals of an independence block, 15 % of their
-        evaluation. Our densities return ``(B,)`` floats and no blobs.
+        value, looking for blobs): ~0.19 ms for the 1024 proposals of an independence block, ~12 µs for a
+        16-walker step (measured with a trivial density). Our densities return ``(B,)`` floats and no blobs.
         """
         if not self.vectorize:
             return super().compute_log_prob(coords)

@@ -437,12 +437,12 @@ class _Mixture:
             z = (flat - a) @ inv.T
             terms[c] = -0.5 * (df + self.dim) * np.log1p(np.sum(z * z, axis=1) / (df * scale ** 2))
         terms += (self.log_weights - self.logdets)[:, None]
-        if len(terms) > 1:
-            # Every term is finite. scipy's logsumexp costs ~80 µs a call whatever the size, more than the
-            # rest of a step's ln q for a few walkers.
-            top = terms.max(axis=0)
-            terms = top + np.log(np.exp(terms - top).sum(axis=0))
-        return (terms[0] if terms.ndim == 2 else terms).reshape(np.shape(u)[:-1])
+        if len(terms) == 1:
+            return terms[0].reshape(np.shape(u)[:-1])
+        # Every term is finite. scipy's logsumexp costs ~80 µs a call whatever the size, more than the rest
+        # of a step's ln q for a few walkers.
+        top = terms.max(axis=0)
+        return (top + np.log(np.exp(terms - top).sum(axis=0))).reshape(np.shape(u)[:-1])
 
     def draw(self, random, k: int, df: float, scale: float) -> np.ndarray:
         z = random.standard_normal((k, self.dim))
