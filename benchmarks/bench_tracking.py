@@ -135,11 +135,17 @@ def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=prin
             result = map_backend.track(bundle, obs, use_prior=kind != "none", config=config)
             wall = time.perf_counter() - started
             m = evaluate(truth, result)
+            # The root's error in camera coordinates: depth (along the optical axis, + = too far) and sideways.
+            true_root = truth.joints3d[:, list(truth.joint_names).index(result.joint_names[0])]
+            root_error = 1000.0 * (result.joints3d[:, 0] - true_root) @ camera.R.T
             row = {
                 "scenario": name, "prior": kind, "frames": int(obs.uv.shape[0]),
                 "mpjpe_mm": round(m["mpjpe_mm"], 1),
                 "root_relative_mpjpe_mm": round(m["root_relative_mpjpe_mm"], 1),
                 "worst_frame": m["worst_frame"], "worst_frame_mpjpe_mm": round(m["worst_frame_mpjpe_mm"], 1),
+                "root_depth_error_mm": round(float(np.abs(root_error[:, 2]).mean()), 1),
+                "root_depth_bias_mm": round(float(root_error[:, 2].mean()), 1),
+                "root_lateral_error_mm": round(float(np.abs(root_error[:, 0]).mean()), 1),
                 "frames_per_s": round(obs.uv.shape[0] / wall, 2),
                 "evaluations_per_frame": round(float(result.extras["n_evaluations"]) / obs.uv.shape[0], 1),
             }

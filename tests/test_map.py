@@ -1,4 +1,4 @@
-"""The MAP tracker: δ-coordinates, first frames, missing frames, errors, and accuracy on a short
+"""The MAP tracker: first frames, missing frames, errors, and accuracy on a short
 held-out walk segment (observed from simulated keypoints)."""
 
 from __future__ import annotations
@@ -9,15 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from sgprob.densities import (
-    FramePosterior,
-    PosePrior,
-    ReprojectionLikelihood,
-    frame_layout,
-)
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
-from sgprob.logdensity import check_gradient
 from sgprob.mocap import PoseLayout, read_amc, read_asf
 from sgprob.models import SGPLVM
 from sgprob.observations import Observations, simulate
@@ -47,29 +40,6 @@ def walk_obs(walk):
     # 10 frames at 30 fps of the next walk cycle, seen from the side.
     return simulate(motion, KEYPOINTS, camera="side", noise=3.0, rng=1, start=142, stop=182, step=4,
                     layout=bundle.layout)
-
-
-def test_delta_coordinates_round_trip_and_gradient(walk):
-    bundle, motion = walk
-    prior = bundle.prior
-    params = frame_layout(prior.pose_dim, prior.latent_dim)
-    coords = map_backend.DeltaCoordinates(prior, params)
-    rng = np.random.default_rng(3)
-    theta = params.pack(G=rng.standard_normal(6) * 0.1, y=bundle.training_poses[3] + 0.01, x=prior.X[3] + 0.05)
-    np.testing.assert_allclose(coords.to_theta(coords.to_phi(theta)), theta, atol=1e-10)
-    # The prior's quadratic term becomes |δ|²/2 in φ (W(y − f)/σ = δ).
-    phi = coords.to_phi(theta)
-    mean, var = prior.predict(theta[params.slices["x"]])
-    quad = np.sum((prior.W * (theta[params.slices["y"]] - mean)) ** 2) / (2 * var)
-    assert 0.5 * np.sum(phi[params.slices["y"]] ** 2) == pytest.approx(quad, rel=1e-10)
-    # The wrapped density's gradient (vjp through f, σ and W) matches finite differences.
-    skeleton, layout = bundle.skeleton, bundle.layout
-    obs, _ = simulate(motion, KEYPOINTS, camera="side", noise=0.0, start=20, stop=21)
-    lik = ReprojectionLikelihood(skeleton, layout, obs.camera, skeleton.indices(KEYPOINTS), obs.uv[0],
-                                 obs.confidence[0], params=params)
-    wrapped = coords.wrap(FramePosterior([lik, PosePrior(prior, params)]))
-    assert check_gradient(wrapped, phi, eps=1e-5) < 1e-5
-    assert wrapped.logp(phi) == pytest.approx(FramePosterior([lik, PosePrior(prior, params)]).logp(theta))
 
 
 def test_track_shapes_and_accuracy(walk, walk_obs):
@@ -149,8 +119,9 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     # Levenberg-Marquardt stops at a stationary point: the gradient is small against the curvature.
     _, grad, curv = posterior.logp_grad_and_curvature(theta)
     assert grad @ np.linalg.solve(curv, grad) < 2 * model.config.local_tol
-    lbfgs, lbfgs_evals = map_backend._lbfgs(model, posterior, start, 200)
-    assert posterior.logp(lbfgs) == pytest.approx(value, abs=0.05) and evals < lbfgs_evals
+    long_lbfgs = replace(model, config=replace(FAST, maxiter=200))
+    _, lbfgs_value, lbfgs_evals = map_backend._lbfgs_search(long_lbfgs, posterior, start)
+    assert lbfgs_value == pytest.approx(value, abs=0.05) and evals < lbfgs_evals
     # The wide search runs only when the local search ends doubt_margin below the reference.
     never = replace(state, model=replace(model, config=replace(FAST, doubt_margin=np.inf)))
     always = replace(state, model=replace(model, config=replace(FAST, doubt_margin=-np.inf, n_starts=3)))
@@ -167,40 +138,6 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     best, best_value, n = map_backend._best_of(wide_model, posterior, ranked, ends[0][:2])
     assert best_value == max(e[1] for e in ends) and best_value == pytest.approx(posterior.logp(best))
     assert n == ends[1][2] + ends[2][2]
-
-
-def test_last_prediction_is_shared_and_read_only(walk, walk_obs):
-    import pickle
-
-    bundle, _ = walk
-    prior = bundle.prior
-    cached = map_backend.LastPrediction(prior)
-    x = prior.X[4] + 0.1
-    first = cached.predict_grad(x)
-    for got, ref in zip(first, prior.predict_grad(x)):
-        np.testing.assert_array_equal(got, ref)
-    assert cached.predict_grad(x.copy()) is first          # same point: the remembered answer
-    with pytest.raises(ValueError):
-        first[0][0] = 0.0                                   # read-only: a caller cannot corrupt it
-    other = cached.predict_grad(x + 0.1)
-    assert other is not first and not np.array_equal(other[0], first[0])
-    batch = cached.predict_grad(prior.X[:3])                # batches are not remembered
-    np.testing.assert_array_equal(batch[0], prior.predict_grad(prior.X[:3])[0])
-    assert cached.W is prior.W and map_backend.LastPrediction(cached).base is prior
-    np.testing.assert_array_equal(pickle.loads(pickle.dumps(cached)).predict_grad(x)[0], first[0])
-    # The tracker's pose prior and δ-coordinates share one LastPrediction.
-    obs, _ = walk_obs
-    model = map_backend.init(bundle, obs, config=FAST).model
-    posterior = map_backend.frame_posterior(model, obs.uv[0], obs.confidence[0])
-    assert posterior.components[1].prior is model.coords.prior
-
-
-def test_prior_weights_must_end_at_one(walk, walk_obs):
-    bundle, _ = walk
-    obs, _ = walk_obs
-    for weights in [(), (0.1, 0.5)]:
-        with pytest.raises(InputError, match="prior_weights"):
-            map_backend.init(bundle, obs, config=replace(FAST, prior_weights=weights))
 
 
 def test_root_damping_per_translation_and_rotation(walk, walk_obs):

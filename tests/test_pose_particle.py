@@ -15,6 +15,7 @@ from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import particle
 from sgprob.inference import pose_particle as pp
+from sgprob.inference.coordinates import DeltaCoordinates
 from sgprob.mocap import read_bvh
 from sgprob.observations import simulate
 from sgprob.resources_path import resource_path
@@ -23,7 +24,7 @@ from sgprob.training import train_prior
 
 KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 # A cheaper guiding MAP tracker for frames 0-1 keeps the suite fast; the benchmark uses the defaults.
-FAST_MAP = map_backend.MapConfig(n_starts=1, maxiter=20, init_candidates=1, init_root_iters=20, prior_weights=(1.0,))
+FAST_MAP = map_backend.MapConfig(n_starts=1, maxiter=20, init_candidates=1, init_root_iters=20)
 
 
 def config(**kwargs) -> pp.PFConfig:
@@ -57,7 +58,7 @@ def test_to_theta_and_potential_match_the_densities(golf):
     phi[:, sl["y"]] = rng.standard_normal((n, model.params.sizes[1]))
     phi[:, sl["x"]] = bundle.prior.X[rng.integers(0, len(bundle.prior.X), n)] + 0.1 * rng.standard_normal((n, 2))
     theta = pp.to_theta(model, phi)
-    coords = map_backend.DeltaCoordinates(bundle.prior, model.params)
+    coords = DeltaCoordinates(bundle.prior, model.params)
     np.testing.assert_allclose(theta, coords.to_theta(phi), atol=1e-12)
     np.testing.assert_allclose(pp._to_phi(model, theta[7]), phi[7], atol=1e-9)
     # With the Gaussian latent prior the potential is eq. 5 in (δ, x), i.e. PosePrior(variance_weight=0) at θ.
@@ -196,9 +197,12 @@ def test_outputs_follow_the_result_spec(golf, golf_result, tmp_path):
     assert r.extras["samples3d"].shape == (T, 100, J, 3)
     assert r.extras["missing_frames"].size == 0
     assert np.all(r.joints3d_q05 <= r.joints3d_q95)
-    # The mean lies within the particle cloud: inside [q05, q95] for the large majority of coordinates.
+    # The mean lies within the particle cloud: inside [q05, q95] for the large majority of coordinates,
+    # except where one particle carries most of the weight (ESS < 1.5; 21 of 160 frames over rng seeds
+    # 5-20): there the interval collapses onto it and the mean, pulled by the others, lies just outside.
     inside = (r.joints3d >= r.joints3d_q05 - 1e-9) & (r.joints3d <= r.joints3d_q95 + 1e-9)
-    assert inside.mean() > 0.9
+    spread = r.extras["ess"] >= 1.5
+    assert spread.sum() >= T // 2 and inside[spread].mean() > 0.9
     # root = root_pose_from_channels of the mean G, consistent with the root joint's mean position.
     np.testing.assert_allclose(r.root[:, :3], r.joints3d[:, 0], atol=0.02)
     # Samples are draws of the same distribution: their spread brackets the interval.

@@ -17,7 +17,7 @@ The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + Second
    ``2x_{t−1} − x_{t−2}`` and the training latents nearest to ``x_{t−1}`` (with ``y = f(x)``),
    ranked by the posterior (one batched evaluation);
 3. **local search**: Levenberg-Marquardt from the best start with the Gauss-Newton curvature of the
-   posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~10-20 evaluations;
+   posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~5-15 evaluations;
 4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
    average of the previous frames' log posteriors), the **wide search** runs: the local search from
    each of the next best-ranked starts (``n_starts`` in all), and the best end point is kept.
@@ -28,11 +28,8 @@ far off and the posterior drops by tens of nats (docs/tracking.md has the counts
 
 Frames 0 and 1 have no (or only a first-order) dynamics: every training pose is fitted to the image
 by adjusting the root only (starting from the observation file's ``init`` root pose, or from frame 0),
-and the best few are optimised in full by a continuation in the prior weight (``prior_weights``, ending
-at 1): L-BFGS in the coordinates ``φ = [G, δ, x]``, ``y = f(x) + σ(x) δ / W`` (the prior becomes
-``|δ|²/2 + …``, unit-scaled), first with the prior relaxed so that the image can pull the pose across
-the prior's ridges. Frames where every keypoint is missing are
-predicted from the dynamics (pulled onto the prior by the local search) and flagged in
+and the local search runs from the best few (``init_candidates``); the best end point is kept. Frames
+where every keypoint is missing are predicted from the dynamics (pulled onto the prior by the local search) and flagged in
 ``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
 dynamics prediction.
 
@@ -61,9 +58,9 @@ from sgprob.densities import (
 )
 from sgprob.errors import InputError
 from sgprob.inference.history import GaussianHistory
-from sgprob.logdensity import ParameterLayout, Reparametrized
+from sgprob.logdensity import ParameterLayout
 
-__all__ = ["DeltaCoordinates", "FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
+__all__ = ["FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
            "laplace_state_moments", "step", "track"]
 
 
@@ -80,16 +77,12 @@ class MapConfig:
         ``damping_G`` is one value for the six root channels or a pair ``(translation, rotation)``.
     n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
         by the wide search (the best-ranked ones, the local search's included).
-    prior_weights: continuation schedule of the prior weight (the search of frames 0-1); it must end
-        at 1, the posterior itself.
-    reparametrize: that continuation's L-BFGS optimises ``[G, δ, x]`` (True) or ``[G, y, x]`` (False).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
-    maxiter: L-BFGS iterations per stage of the search of frames 0 and 1, and per frame without a
-        prior. init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
+    maxiter: L-BFGS iterations per frame without a prior. init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
         from the root-only fits of frames 0 and 1.
-    local_maxiter, local_tol: Levenberg-Marquardt steps of the local search, and its stopping gain
-        (nats predicted by the quadratic model).
+    local_maxiter, local_tol, local_damping: Levenberg-Marquardt steps of the local search, its stopping
+        gain (nats predicted by the quadratic model) and its initial damping λ (relative to diag(H)).
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
         ``doubt_margin`` nats below the reference, an exponential moving average (weight
         ``reference_decay`` on the past) of the tracked frames' log posteriors.
@@ -111,14 +104,13 @@ class MapConfig:
     damping_y: float = 1.0
     n_neighbours: int = 3
     n_starts: int = 4
-    prior_weights: tuple[float, ...] = (0.1, 1.0)
-    reparametrize: bool = True
     variance_weight: float = 0.5
     maxiter: int = 60
     init_root_iters: int = 40
     init_candidates: int = 3
     local_maxiter: int = 50
-    local_tol: float = 1e-3
+    local_tol: float = 0.02
+    local_damping: float = 0.03
     doubt_margin: float = 20.0
     reference_decay: float = 0.8
     history: str = "map"
@@ -145,7 +137,6 @@ class MapModel:
     train_x: np.ndarray
     root_init: np.ndarray
     config: MapConfig
-    coords: DeltaCoordinates | None = None
     likelihood: ReprojectionLikelihood | None = None
 
 
@@ -177,95 +168,6 @@ class MapState:
     gaussian: GaussianHistory | None = None       # MapConfig.history = "laplace" only
 
 
-class LastPrediction:
-    """A latent prior whose single-point ``predict_grad`` remembers its last answer.
-
-    An L-BFGS evaluation in φ maps φ to θ, evaluates the pose prior at θ and pulls the gradient back,
-    all at the same x: sharing this object between :class:`DeltaCoordinates` and the frame's
-    :class:`PosePrior` makes that one ``predict_grad``, not one per use. The remembered arrays are
-    read-only. Everything else is the wrapped prior's (attribute access is delegated).
-    """
-
-    def __init__(self, prior):
-        self.base = prior.base if isinstance(prior, LastPrediction) else prior
-        self._last = (None, None)
-
-    def __getattr__(self, name):
-        # Only reached for names this object lacks; its own (and dunder lookups while unpickling,
-        # before __dict__ is restored) must not recurse into the delegation.
-        if name.startswith("__") or name in ("base", "_last"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
-    def predict_grad(self, x):
-        """``base.predict_grad(x)``; for one point ``(q,)`` the last result is reused for the same x."""
-        x = np.asarray(x, dtype=float)
-        if x.ndim != 1:
-            return self.base.predict_grad(x)
-        key = x.tobytes()
-        if key != self._last[0]:
-            out = self.base.predict_grad(x)
-            for a in out:
-                a.setflags(write=False)
-            self._last = (key, out)
-        return self._last[1]
-
-
-class DeltaCoordinates:
-    """``θ = [G, y, x] ↔ φ = [G, δ, x]`` with ``y = f(x) + s(x) ⊙ δ``, ``s(x) = σ(x) / W``.
-
-    In φ the SGPLVM term ``|W(y − f(x))|²/(2σ²(x))`` is ``|δ|²/2``: unit curvature, whereas in θ it
-    is ``W²/σ²`` per angle, 1-2 orders of magnitude stiffer than the image term. f, σ² and their
-    derivatives come from ``prior.predict_grad``; ``self.prior`` is the prior as a
-    :class:`LastPrediction`, to be shared with the density evaluated in φ.
-    """
-
-    def __init__(self, prior, params: ParameterLayout):
-        self.prior = LastPrediction(prior)
-        self.params = params
-        self.dim = params.size
-        self._G = params.slices["G"]
-        self._y = params.slices["y"]
-        self._x = params.slices["x"]
-
-    def _predict(self, x):
-        mean, var, dmean, dvar = self.prior.predict_grad(x)
-        sd = np.sqrt(var)
-        return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
-
-    def to_theta(self, phi):
-        phi = np.asarray(phi, dtype=float)
-        mean, s, _, _ = self._predict(phi[..., self._x])
-        theta = phi.copy()
-        theta[..., self._y] = mean + s * phi[..., self._y]
-        return theta
-
-    def to_phi(self, theta):
-        theta = np.asarray(theta, dtype=float)
-        mean, s, _, _ = self._predict(theta[..., self._x])
-        phi = theta.copy()
-        phi[..., self._y] = (theta[..., self._y] - mean) / s
-        return phi
-
-    def vjp(self, phi, g):
-        """``(dθ/dφ)ᵀ g`` at φ ``(dim,)``: the gradient in φ of a function with θ-gradient g."""
-        x = phi[self._x]
-        delta = phi[self._y]
-        _, s, dmean, dsd = self._predict(x)
-        gy = g[self._y]
-        out = g.copy()
-        out[self._y] = s * gy
-        # y = f(x) + (σ(x)/W) δ: dy/dx = df/dx + (δ/W) ⊗ dσ/dx.
-        out[self._x] = g[self._x] + dmean.T @ gy + dsd * float(np.sum(delta / self.prior.W * gy))
-        return out
-
-    def wrap(self, density) -> Reparametrized:
-        """The density in φ with no Jacobian term: the same objective, so its mode maps to θ's mode."""
-        zero = lambda u: np.zeros(np.shape(u)[:-1])
-        return Reparametrized(density, self.to_theta, self.to_phi, zero, vjp=self.vjp,
-                              grad_log_abs_det_jac=lambda u: np.zeros(self.dim))
-
-
 # ---------------------------------------------------------------------------- construction
 def _bundle_parts(bundle):
     try:
@@ -288,8 +190,6 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     ``init`` root pose (the MAP tracker does not search over the root's initial placement).
     """
     config = config or MapConfig()
-    if not config.prior_weights or config.prior_weights[-1] != 1.0:
-        raise InputError(f"config.prior_weights must end at 1 (the posterior itself), got {config.prior_weights}")
     prior, skeleton, layout, train_y = _bundle_parts(bundle)
     kidx = _keypoint_indices(skeleton, observations.keypoints)
     if observations.init is None:
@@ -307,13 +207,12 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     sigma_G = per_root_channel(config.sigma_G, "config.sigma_G")
     damping_G = per_root_channel(config.damping_G, "config.damping_G")
     sigma_y = np.maximum(config.sigma_y_fraction * train_y.std(axis=0), config.sigma_y_floor)
-    coords = DeltaCoordinates(prior, params) if (use_prior and config.reparametrize) else None
     # The image term without observations: each frame's is a copy sharing its kinematics.
     likelihood = ReprojectionLikelihood(skeleton, layout, observations.camera, kidx, np.full((len(kidx), 2), np.nan),
                                         np.zeros(len(kidx)), sigma=config.sigma_px, robust=config.robust,
                                         params=params)
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
-                     sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, coords, likelihood)
+                     sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, likelihood)
     return MapState(model)
 
 
@@ -336,9 +235,7 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
     weight = cfg.variance_weight if variance_weight is None else variance_weight
     components = [model.likelihood.with_observations(uv, confidence)]
     if model.prior is not None:
-        # In the φ coordinates the prior shares its last prediction with them (LastPrediction).
-        prior = model.coords.prior if model.coords is not None else model.prior
-        components.append(PosePrior(prior, model.params, weight))
+        components.append(PosePrior(model.prior, model.params, weight))
     history = tuple(history)
     if dynamics is not None:
         components.append(dynamics)
@@ -390,15 +287,17 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     (−logp is a sum of squares - image, dynamics, ``|W(y − f(x))/σ(x)|²`` and ``|x|²`` - plus the
     prior's ``v (D/2) ln σ²(x)``, which enters through its gradient only). Each step solves
     ``(H + λ diag(H)) s = ∇logp`` and is taken when −logp decreases (a non-finite value - a joint
-    crossing the camera plane - counts as a failed step); λ follows Nielsen's rule. GN needs no
+    crossing the camera plane - counts as a failed step); λ starts at ``local_damping`` and follows
+    Nielsen's rule. GN needs no
     well-conditioned coordinates (it is invariant to rescaling), so it runs in θ, where an evaluation
     is cheapest. It stops when the quadratic model promises less than ``local_tol`` nats (the
-    posterior's width is ~1 nat per direction), or after ``local_maxiter`` steps.
+    posterior's width is ~1 nat per direction), or after ``local_maxiter`` steps. How ``local_damping``
+    and ``local_tol`` were chosen: docs/tracking.md, "Fourth speed pass".
     """
     cfg = model.config
     theta = np.asarray(theta0, dtype=float)
     value, grad, curv = posterior.logp_grad_and_curvature(theta)
-    evals, lam, nu = 1, 1e-3, 2.0
+    evals, lam, nu = 1, cfg.local_damping, 2.0
     if not np.isfinite(value):
         return theta, value, evals
     for _ in range(cfg.local_maxiter):
@@ -423,38 +322,26 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     return theta, float(value), evals
 
 
-def _lbfgs(model: MapModel, density, theta0: np.ndarray, maxiter: int) -> tuple[np.ndarray, int]:
-    """L-BFGS from θ0 on ``density`` (in φ coordinates when the model has them).
-
-    Returns ``(θ, evaluations)``. Non-finite values (a joint crossing the camera plane) are
-    reported to L-BFGS as a very poor point so the line search backs off instead of aborting.
+def _lbfgs_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """L-BFGS (``maxiter`` iterations) from θ0 -> ``(θ, logp(θ), evaluations)``: the search of every frame
+    without a prior. (With Levenberg-Marquardt instead, the no-prior baseline's answers change both ways,
+    golf-offset 309 -> 382 mm, walk-03-side 553 -> 432 mm; the baseline is kept as it was measured.)
+    Non-finite values (a joint crossing the camera plane) are reported to L-BFGS as a very poor point
+    so the line search backs off instead of aborting.
     """
-    target = model.coords.wrap(density) if model.coords is not None else density
-    u0 = model.coords.to_phi(theta0) if model.coords is not None else theta0
     count = [0]
 
-    def objective(u):
+    def objective(theta):
         count[0] += 1
-        value, grad = target.logp_and_grad(u)
+        value, grad = posterior.logp_and_grad(theta)
         if not np.isfinite(value) or not np.all(np.isfinite(grad)):
-            return 1e300, np.zeros_like(u)
+            return 1e300, np.zeros_like(theta)
         return -value, -grad
 
-    res = minimize(objective, u0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter, "gtol": 1e-6})
-    u = res.x if np.isfinite(res.fun) and res.fun < 1e300 else u0
-    theta = model.coords.to_theta(u) if model.coords is not None else u
-    return theta, count[0]
-
-
-def _continuation(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
-    """L-BFGS through the prior weights (``prior_weights``, ``maxiter`` iterations each) -> ``(θ, logp(θ),
-    evaluations)``: the search of frames 0 and 1 from each candidate, and of every frame without a prior."""
-    theta, evals = theta0, 0
-    weights = model.config.prior_weights if model.prior is not None else (1.0,)
-    for w in weights:
-        theta, n = _lbfgs(model, posterior.with_prior_weight(w), theta, model.config.maxiter)
-        evals += n
-    return theta, float(posterior.logp(theta)), evals
+    res = minimize(objective, theta0, jac=True, method="L-BFGS-B",
+                   options={"maxiter": model.config.maxiter, "gtol": 1e-6})
+    theta = res.x if np.isfinite(res.fun) and res.fun < 1e300 else np.asarray(theta0, dtype=float)
+    return theta, float(posterior.logp(theta)), count[0]
 
 
 def _best_of(model: MapModel, posterior: FramePosterior, ranked: np.ndarray, local: tuple[np.ndarray, float]
@@ -517,13 +404,15 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
 
 
 def _first_frames(model: MapModel, likelihood, posterior, G0: np.ndarray, extra=None):
-    """Frames 0 and 1: root-only fits of all training poses, then full MAP from the best few."""
+    """Frames 0 and 1: root-only fits of all training poses, then the local search (without a prior:
+    L-BFGS) from the best few, keeping the best end point."""
     fitted, evals = _fit_roots(model, likelihood, G0)
     ranked = fitted[np.argsort(-posterior.logp_batch(fitted))[: model.config.init_candidates]]
     starts = ranked if extra is None else np.vstack([extra[None], ranked])
+    search = _local_search if model.prior is not None else _lbfgs_search
     best, best_value = starts[0], -np.inf
     for s in starts:
-        theta, value, n = _continuation(model, posterior, s)
+        theta, value, n = search(model, posterior, s)
         evals += n
         if value > best_value:
             best, best_value = theta, value
@@ -580,7 +469,7 @@ def step(state: MapState, uv, confidence) -> MapState:
         sl = model.params.slices
         G_hat, y_hat = dyn.mean_theta[sl["G"]], dyn.mean_theta[sl["y"]]
         if model.prior is None:
-            theta, value, evals = _continuation(model, posterior, dyn.mean_theta)
+            theta, value, evals = _lbfgs_search(model, posterior, dyn.mean_theta)
         else:
             theta, value, evals, wide = _search(model, posterior, _latent_starts(model, G_hat, y_hat, history),
                                                 state.reference_logp)

@@ -56,6 +56,7 @@ from sgprob.densities import (
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
+from sgprob.inference.coordinates import DeltaCoordinates
 from sgprob.inference.history import GaussianHistory, gaussian_transport
 from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
 
@@ -267,7 +268,7 @@ def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
     ``log|det dθ/dφ| = Σ_i ln(σ(x)/W_i) = (D/2) ln σ²(x) − Σ_i ln W_i`` (dθ/dφ is block triangular with
     ``diag(σ(x)/W)`` on the δ block), so samples of φ mapped by ``to_theta`` are samples of the posterior.
     """
-    coords = map_backend.DeltaCoordinates(prior, params)
+    coords = DeltaCoordinates(prior, params)
     sl_x = params.slices["x"]
     D = prior.pose_dim
     log_w = float(np.sum(np.log(prior.W)))

@@ -9,7 +9,7 @@ Online, one frame at a time::
 or ``track(bundle, observations, n_particles=1000, rng=0)`` -> :class:`~sgprob.results.TrackingResult`.
 
 State. Each particle is ``φ = [G (6), δ (D), x (q)]`` (laid out like ``frame_layout(D, q)``, with δ in
-the pose block), the non-centred coordinates of :class:`sgprob.inference.map.DeltaCoordinates`:
+the pose block), the non-centred coordinates of :class:`sgprob.inference.coordinates.DeltaCoordinates`:
 ``y = f(x) + σ(x)/W ⊙ δ``. In φ the eq. 5 prior ``exp(−L(x, y))`` - a normalised density
 ``p(y | x) p(x)`` - is exactly ``N(δ; 0, I) N(x; 0, I)`` (the ``(D/2) ln σ²(x)`` term of L cancels the
 Jacobian ``|dy/dδ| = Π σ(x)/W``), so sampling in φ targets the same posterior as sampling θ = [G, y, x]

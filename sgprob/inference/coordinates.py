@@ -1,0 +1,57 @@
+"""The non-centred pose coordinates ``φ = [G, δ, x]`` of the MCMC and particle-filter backends.
+
+``y = f(x) + s(x) ⊙ δ`` with ``s(x) = σ(x) / W``: in φ the SGPLVM term ``|W(y − f(x))|²/(2σ²(x))`` of
+eq. 5 is ``|δ|²/2``, unit-scaled, whereas in θ = [G, y, x] it is ``W²/σ²`` per angle, 1-2 orders of
+magnitude stiffer than the image term. A sampler's proposals are therefore far better scaled in φ.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgprob.logdensity import ParameterLayout
+
+__all__ = ["DeltaCoordinates"]
+
+
+class DeltaCoordinates:
+    """``θ = [G, y, x] ↔ φ = [G, δ, x]`` for a latent prior (f, σ² and their derivatives from
+    ``prior.predict_grad``) and the frame layout ``params``; points are ``(…, dim)``."""
+
+    def __init__(self, prior, params: ParameterLayout):
+        self.prior = prior
+        self.params = params
+        self.dim = params.size
+        self._y = params.slices["y"]
+        self._x = params.slices["x"]
+
+    def _predict(self, x):
+        mean, var, dmean, dvar = self.prior.predict_grad(x)
+        sd = np.sqrt(var)
+        return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
+
+    def to_theta(self, phi):
+        phi = np.asarray(phi, dtype=float)
+        mean, s, _, _ = self._predict(phi[..., self._x])
+        theta = phi.copy()
+        theta[..., self._y] = mean + s * phi[..., self._y]
+        return theta
+
+    def to_phi(self, theta):
+        theta = np.asarray(theta, dtype=float)
+        mean, s, _, _ = self._predict(theta[..., self._x])
+        phi = theta.copy()
+        phi[..., self._y] = (theta[..., self._y] - mean) / s
+        return phi
+
+    def vjp(self, phi, g):
+        """``(dθ/dφ)ᵀ g`` at φ ``(dim,)``: the gradient in φ of a function with θ-gradient g."""
+        x = phi[self._x]
+        delta = phi[self._y]
+        _, s, dmean, dsd = self._predict(x)
+        gy = g[self._y]
+        out = g.copy()
+        out[self._y] = s * gy
+        # y = f(x) + (σ(x)/W) δ: dy/dx = df/dx + (δ/W) ⊗ dσ/dx.
+        out[self._x] = g[self._x] + dmean.T @ gy + dsd * float(np.sum(delta / self.prior.W * gy))
+        return out
