@@ -25,7 +25,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.monte_carlo import multinomial_resample, stratified_resample, systematic_resample
+from filterpy.monte_carlo import (
+    multinomial_resample,
+    stratified_resample,
+    systematic_resample,
+)
 from scipy.special import logsumexp
 
 from sgprob.errors import InputError
