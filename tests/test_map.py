@@ -135,7 +135,7 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     wide_model = replace(model, config=replace(FAST, n_starts=3))
     ranked = np.array([start, state.history[-1], state.history[-2], start])
     ends = [map_backend._local_search(wide_model, posterior, r) for r in ranked[:3]]
-    best, best_value, n = map_backend._best_of(wide_model, posterior, ranked, ends[0][:2])
+    best, best_value, n = map_backend._best_of(wide_model, posterior, ranked[1:3], best=ends[0][:2])
     assert best_value == max(e[1] for e in ends) and best_value == pytest.approx(posterior.logp(best))
     assert n == ends[1][2] + ends[2][2]
 

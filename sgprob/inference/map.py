@@ -29,8 +29,8 @@ far off and the posterior drops by tens of nats (docs/tracking.md has the counts
 Frames 0 and 1 have no (or only a first-order) dynamics: every training pose is fitted to the image
 by adjusting the root only (starting from the observation file's ``init`` root pose, or from frame 0),
 and the local search runs from the best few (``init_candidates``); the best end point is kept. Frames
-where every keypoint is missing are predicted from the dynamics (pulled onto the prior by the local search) and flagged in
-``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
+where every keypoint is missing are predicted from the dynamics (pulled onto the prior by the local
+search) and flagged in ``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
 dynamics prediction.
 
 ``MapConfig(history="laplace")`` (opt-in) conditions each frame on a Gaussian over the previous two frames'
@@ -79,8 +79,8 @@ class MapConfig:
         by the wide search (the best-ranked ones, the local search's included).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
-    maxiter: L-BFGS iterations per frame without a prior. init_root_iters: iterations of the root-only fits. init_candidates: training poses kept
-        from the root-only fits of frames 0 and 1.
+    maxiter: L-BFGS iterations per frame without a prior. init_root_iters: iterations of the root-only
+        fits. init_candidates: training poses kept from the root-only fits of frames 0 and 1.
     local_maxiter, local_tol, local_damping: Levenberg-Marquardt steps of the local search, its stopping
         gain (nats predicted by the quadratic model) and its initial damping λ (relative to diag(H)).
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
@@ -288,9 +288,8 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     prior's ``v (D/2) ln σ²(x)``, which enters through its gradient only). Each step solves
     ``(H + λ diag(H)) s = ∇logp`` and is taken when −logp decreases (a non-finite value - a joint
     crossing the camera plane - counts as a failed step); λ starts at ``local_damping`` and follows
-    Nielsen's rule. GN needs no
-    well-conditioned coordinates (it is invariant to rescaling), so it runs in θ, where an evaluation
-    is cheapest. It stops when the quadratic model promises less than ``local_tol`` nats (the
+    Nielsen's rule. GN needs no well-conditioned coordinates (it is invariant to rescaling), so it runs
+    in θ, where an evaluation is cheapest. It stops when the quadratic model promises less than ``local_tol`` nats (the
     posterior's width is ~1 nat per direction), or after ``local_maxiter`` steps. How ``local_damping``
     and ``local_tol`` were chosen: docs/tracking.md, "Fourth speed pass".
     """
@@ -344,23 +343,26 @@ def _lbfgs_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     return theta, float(posterior.logp(theta)), count[0]
 
 
-def _best_of(model: MapModel, posterior: FramePosterior, ranked: np.ndarray, local: tuple[np.ndarray, float]
-             ) -> tuple[np.ndarray, float, int]:
-    """The wide search: the local search from each of the next best-ranked starts, ``ranked[1:n_starts]``
-    (``local = (θ, logp)`` is its result from ``ranked[0]``) -> the best ``(θ, logp(θ), evaluations)``.
+def _best_of(model: MapModel, posterior: FramePosterior, starts: np.ndarray, search=_local_search,
+             best: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, float, int]:
+    """``search`` from each of ``starts (S, dim)`` -> the best end point ``(θ, logp(θ), evaluations)``;
+    ``best = (θ, logp)``, a result already in hand, competes too (without one: ``starts[0]``, −∞).
 
-    Diverse starts are what recovers a doubtful frame, not a relaxed prior: an L-BFGS stage at prior
-    weight 0.1 before each of these searches (the previous wide search) reached the same end points
-    at 2-4x the evaluations (docs/tracking.md, "Third speed pass").
+    The wide search is the local search from the next best-ranked starts, ``ranked[1:n_starts]``, against
+    the local search's own result: diverse starts are what recovers a doubtful frame, not a relaxed
+    prior (an L-BFGS stage at prior weight 0.1 before each of these searches, the previous wide search,
+    reached the same end points at 2-4x the evaluations: docs/tracking.md, "Third speed pass").
     """
-    best, best_value = local[0], local[1] if np.isfinite(local[1]) else -np.inf
+    best_theta, best_value = best if best is not None else (starts[0], -np.inf)
+    if not np.isfinite(best_value):
+        best_value = -np.inf
     evals = 0
-    for start in ranked[1: model.config.n_starts]:
-        theta, value, n = _local_search(model, posterior, start)
+    for start in starts:
+        theta, value, n = search(model, posterior, start)
         evals += n
         if value > best_value:
-            best, best_value = theta, value
-    return best, best_value, evals
+            best_theta, best_value = theta, value
+    return best_theta, best_value, evals
 
 
 def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, reference: float | None):
@@ -376,7 +378,7 @@ def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, refe
     theta, value, evals = _local_search(model, posterior, ranked[0])
     doubtful = reference is not None and not value >= reference - model.config.doubt_margin
     if doubtful:
-        theta, value, n = _best_of(model, posterior, ranked, (theta, value))
+        theta, value, n = _best_of(model, posterior, ranked[1: model.config.n_starts], best=(theta, value))
         evals += n
     return theta, value, evals, doubtful
 
@@ -409,14 +411,8 @@ def _first_frames(model: MapModel, likelihood, posterior, G0: np.ndarray, extra=
     fitted, evals = _fit_roots(model, likelihood, G0)
     ranked = fitted[np.argsort(-posterior.logp_batch(fitted))[: model.config.init_candidates]]
     starts = ranked if extra is None else np.vstack([extra[None], ranked])
-    search = _local_search if model.prior is not None else _lbfgs_search
-    best, best_value = starts[0], -np.inf
-    for s in starts:
-        theta, value, n = search(model, posterior, s)
-        evals += n
-        if value > best_value:
-            best, best_value = theta, value
-    return best, best_value, evals
+    best, best_value, n = _best_of(model, posterior, starts, _local_search if model.prior is not None else _lbfgs_search)
+    return best, best_value, evals + n
 
 
 def _latent_starts(model: MapModel, G_hat, y_hat, history) -> np.ndarray:
