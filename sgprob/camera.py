@@ -395,6 +395,38 @@ class Camera:
         dist = float(np.max(np.maximum(needed, _MIN_DEPTH) + depth_offset))
         return cls.look_at(centre + dist * axis, centre, up=up, focal=f, image_size=image_size)
 
+    def body_pose(self, points, uv) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The world pose of a rigid body seen in the image (perspective-n-point, ``cv2.solvePnP``).
+
+        Args:
+            points: (N, 3) points of the body in its own frame, metres, N >= 4 (not all on a line).
+            uv: (N, 2) their pixel positions.
+        Returns:
+            ``(rvec (3,), position (3,), rms)``: the body maps to the world as ``X = R(rvec) p + position``,
+            and ``rms`` is the root-mean-square reprojection error in pixels; None when OpenCV finds no
+            pose with every point in front of the camera.
+        """
+        p = np.ascontiguousarray(self._points(points).reshape(-1, 3))
+        q = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
+        if len(p) < 4 or len(q) != len(p):
+            raise InputError(f"need >= 4 points and as many pixels, got {len(p)} and {len(q)}")
+        try:
+            # SQPnP finds the global least-squares pose without a start; LM then polishes it.
+            ok, rvec, tvec = cv2.solvePnP(p, q, self.K, self.dist, flags=cv2.SOLVEPNP_SQPNP)
+            if ok:
+                rvec, tvec = cv2.solvePnPRefineLM(p, q, self.K, self.dist, rvec, tvec)
+        except cv2.error:
+            return None
+        if not ok:
+            return None
+        body_to_camera, _ = cv2.Rodrigues(rvec)
+        if np.any((p @ body_to_camera.T + tvec.ravel())[:, 2] <= 0):
+            return None
+        R = self._R.T @ body_to_camera
+        position = self._R.T @ (tvec.ravel() - self.tvec)
+        rms = float(np.sqrt(np.mean(np.sum((self.project(p @ R.T + position) - q) ** 2, axis=1))))
+        return cv2.Rodrigues(R)[0].ravel(), position, rms
+
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict: ``K``, ``rvec``, ``tvec``, ``dist`` (as in the observation format) and ``image_size``."""

@@ -157,7 +157,7 @@ def cmd_track(args: argparse.Namespace) -> str:
 def cmd_evaluate(args: argparse.Namespace) -> str:
     from sgprob.results import evaluate, load_result
 
-    metrics = evaluate(load_result(args.truth), load_result(args.result))
+    metrics = evaluate(load_result(args.truth, truth=True), load_result(args.result))
     text = json.dumps(metrics, indent=2)
     if args.out is not None:
         Path(args.out).write_text(text + "\n")

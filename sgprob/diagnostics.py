@@ -264,7 +264,7 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
         _save(fig, out / "interval_width.png", files)
 
     if truth is not None:
-        tr = result_arrays(truth)
+        tr = result_arrays(truth, truth=True)
         true = np.asarray(tr["joints3d"], dtype=float)
         tnames = [str(n) for n in tr.get("joint_names", names)]
         absent = [n for n in names if n not in tnames]

@@ -57,10 +57,11 @@ def _active_indices(prior: Any) -> np.ndarray | None:
     return None
 
 
-def result_arrays(result: Any) -> dict[str, np.ndarray]:
+def result_arrays(result: Any, truth: bool = False) -> dict[str, np.ndarray]:
     """Plain ``{key: ndarray}`` view of a tracking result.
 
-    ``result`` may be a path to a result ``.npz`` (read with :func:`sgprob.results.load_result`),
+    ``result`` may be a path to a result ``.npz`` (read with :func:`sgprob.results.load_result`, with
+    ``truth`` passed on: a ground-truth file needs only ``joint_names`` and ``joints3d``),
     a :class:`~sgprob.results.TrackingResult`, or a mapping of result-file keys (what ``numpy.load``
     returns). Keys follow ``shared/spec/formats.md``; backend extras (``ess``, ``samples3d``, ...)
     are kept.
@@ -68,7 +69,7 @@ def result_arrays(result: Any) -> dict[str, np.ndarray]:
     if isinstance(result, (str, os.PathLike)):
         from sgprob.results import load_result
 
-        result = load_result(Path(result))
+        result = load_result(Path(result), truth=truth)
     if isinstance(result, Mapping) or hasattr(result, "files"):  # dict or numpy NpzFile
         return {k: np.asarray(result[k]) for k in (result.files if hasattr(result, "files") else result.keys())}
     if dataclasses.is_dataclass(result) and hasattr(result, "joints3d"):  # TrackingResult
@@ -230,7 +231,7 @@ def plot_uncertainty(result: Any, truth: Any = None, joints: Sequence[str | int]
     idx = _joint_indices(names, joints, (q95 - q05) if has_band else None)
     gt = None
     if truth is not None:
-        tr = result_arrays(truth)
+        tr = result_arrays(truth, truth=True)
         gt_all = np.asarray(tr["joints3d"], dtype=float)
         if gt_all.shape[0] != T:
             raise InputError(f"truth has {gt_all.shape[0]} frames, result has {T}")

@@ -1,10 +1,12 @@
 """Tracking results: the ``sgprob-result/1`` NPZ file and evaluation metrics against a ground truth.
 
-The file layout is the table of ``shared/spec/formats.md``. Required keys: ``format``, ``joint_names``,
-``joints3d``, ``root``, ``backend``, ``prior``. Optional: ``joints3d_q05`` and ``joints3d_q95`` (both or
-neither), ``latent``, ``pose``, ``log_posterior``, ``runtime_s``. Every other array in the file is a
-backend-specific extra (``ess``, ``acceptance``, ``samples3d``, ...) and is kept in
-:attr:`TrackingResult.extras`.
+The file layout is the table of ``shared/spec/formats.md``. Required keys: ``joint_names``, ``joints3d``,
+``root``, ``backend``, ``prior``. Optional: ``joints3d_q05`` and ``joints3d_q95`` (both or neither), ``latent``,
+``pose``, ``log_posterior``, ``runtime_s``. Every other array in the file is a backend-specific extra (``ess``,
+``acceptance``, ``samples3d``, ...) and is kept in :attr:`TrackingResult.extras`. sgprob writes a ``format`` key
+(``sgprob-result/1``) too; a reader refuses another format, but accepts a file without one, since the spec's
+table - what other programs write - has no such key. A ground-truth file (:func:`load_result` with
+``truth=True``, ``sgprob evaluate --truth``) needs only ``joint_names`` and ``joints3d``.
 """
 
 from __future__ import annotations
@@ -157,8 +159,13 @@ class TrackingResult:
         return path
 
 
-def load_result(path: str | PathLike) -> TrackingResult:
-    """Read an ``sgprob-result/1`` NPZ file, raising FormatError naming the field on any problem."""
+def load_result(path: str | PathLike, truth: bool = False) -> TrackingResult:
+    """Read an ``sgprob-result/1`` NPZ file, raising FormatError naming the field on any problem.
+
+    ``truth``: the file is a ground truth (e.g. from another program), of which only ``joint_names`` and
+    ``joints3d`` are needed; a missing ``backend`` reads as ``"truth"``, ``prior`` as ``"none"`` and ``root``
+    as NaN (``evaluate`` does not use it). The keys present are validated as in a result.
+    """
 
     def fail(name, message):
         return FormatError(message, path=path, field=name or None)
@@ -188,11 +195,13 @@ def load_result(path: str | PathLike) -> TrackingResult:
         # NpzFile hands back raw bytes for members that are not .npy arrays.
         if not isinstance(value, np.ndarray):
             raise fail(key, "is not a numpy array member")
-    if "format" not in data:
-        raise fail("format", "missing; not an sgprob result file")
-    fmt = data["format"]
-    if fmt.dtype.kind != "U" or fmt.ndim != 0 or str(fmt) != RESULT_FORMAT:
+    fmt = data.get("format")
+    if fmt is not None and (fmt.dtype.kind != "U" or fmt.ndim != 0 or str(fmt) != RESULT_FORMAT):
         raise fail("format", f"expected {RESULT_FORMAT!r}, got {fmt!r}")
+    if truth:
+        data = {"backend": np.str_("truth"), "prior": np.str_("none"), **data}
+        if "root" not in data and isinstance(data.get("joints3d"), np.ndarray) and data["joints3d"].ndim == 3:
+            data["root"] = np.full((data["joints3d"].shape[0], 6), np.nan)
     kwargs: dict[str, Any] = {}
     for name in ("joint_names", *_REQUIRED_STRINGS, *_ARRAY_SHAPES):
         if name in data:

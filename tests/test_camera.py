@@ -42,6 +42,26 @@ def test_numpy_projection_equals_cv2(dist_name):
     np.testing.assert_allclose(uv_np, uv, rtol=0, atol=1e-8)
 
 
+@pytest.mark.parametrize("dist_name", ["none", "five"])
+def test_body_pose_recovers_a_rigid_placement(dist_name):
+    """A body of 7 points placed by a known (rotation, position) is placed back by PnP from its pixels."""
+    rng = np.random.default_rng(3)
+    cam = _camera(DISTORTIONS[dist_name])
+    body = rng.normal(0.0, 0.4, size=(7, 3))
+    rvec, position = np.array([0.3, -1.2, 0.2]), np.array([0.2, 0.1, -0.3])
+    R, _ = cv2.Rodrigues(rvec)
+    uv = cam.project(body @ R.T + position)
+    got_rvec, got_position, rms = cam.body_pose(body, uv)
+    np.testing.assert_allclose(cv2.Rodrigues(got_rvec)[0], R, atol=1e-6)
+    np.testing.assert_allclose(got_position, position, atol=1e-6)
+    assert rms < 1e-6
+    # With 3 px of noise the placement is still close, and the error reports the noise.
+    noisy = cam.body_pose(body, uv + rng.normal(0.0, 3.0, uv.shape))
+    assert np.linalg.norm(noisy[1] - position) < 0.1 and 1.0 < noisy[2] < 6.0
+    with pytest.raises(InputError, match="4 points"):
+        cam.body_pose(body[:3], uv[:3])
+
+
 @pytest.mark.parametrize("dist_name", list(DISTORTIONS))
 def test_jacobian_matches_finite_differences(dist_name):
     rng = np.random.default_rng(1)

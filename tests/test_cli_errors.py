@@ -332,6 +332,17 @@ def test_track_with_a_bad_config(config, named, good, model, capsys, tmp_path):
     assert not (tmp_path / "r.npz").exists()
 
 
+def test_track_without_init_and_too_few_keypoints_to_place_the_root(good, model, capsys, tmp_path):
+    files, text = good
+    doc = json.loads(text["obs"])
+    del doc["init"]                                    # 2 keypoints: PnP needs 4
+    bad = write(tmp_path, "no_init.json", json.dumps(doc))
+    code, out, err = run(capsys, "track", "--model", model, "--observations", bad, "--out", tmp_path / "r.npz",
+                         "--quiet")
+    assert_one_line_error(code, out, err)
+    assert "init" in err and "4 visible keypoints" in err
+
+
 def test_track_config_reaches_the_backend(good, model, capsys, tmp_path):
     from sgprob.inference.map import MapConfig
     from sgprob.inference.pose_mcmc import McmcConfig
@@ -370,7 +381,6 @@ def _npz_cases(tmp_path, truth_path):
         "truncated": raw[: len(raw) // 2],
         "npy renamed npz": npy.read_bytes(),
         "missing joints3d": edited(joints3d=None),
-        "missing format": edited(format=None),
         "wrong format": edited(format=np.str_("sgprob-model/1")),
         "joints3d 2-D coordinates": edited(joints3d=base["joints3d"][..., :2]),
         "joints3d strings": edited(joints3d=np.full(base["joints3d"].shape, "x")),
@@ -387,8 +397,7 @@ def _pickled_npz(tmp_path, base):
     return path.read_bytes()
 
 
-NPZ_CASE_NAMES = ["text renamed npz", "empty", "truncated", "npy renamed npz", "missing joints3d",
-                  "missing format", "wrong format", "joints3d 2-D coordinates", "joints3d strings",
+NPZ_CASE_NAMES = ["text renamed npz", "empty", "truncated", "npy renamed npz", "missing joints3d", "wrong format", "joints3d 2-D coordinates", "joints3d strings",
                   "root wrong frames", "object array"]
 
 
@@ -400,6 +409,22 @@ def test_evaluate_with_broken_npz(case, role, good, capsys, tmp_path):
     other = "truth" if role == "result" else "result"
     result = run(capsys, "evaluate", f"--{role}", bad, f"--{other}", files["truth"])
     assert_one_line_error(*result, names=bad)
+
+
+def test_evaluate_files_of_another_program(good, capsys, tmp_path):
+    """A truth of only ``joint_names`` and ``joints3d``, and a result of the spec's keys without sgprob's
+    ``format``, score as the files sgprob writes do."""
+    files, _ = good
+    with np.load(files["truth"], allow_pickle=False) as z:
+        base = {k: z[k] for k in z.files}
+    truth = write(tmp_path, "their_truth.npz", _npz_bytes(tmp_path, joint_names=base["joint_names"],
+                                                          joints3d=base["joints3d"]))
+    shifted = {k: v for k, v in base.items() if k != "format"}
+    shifted["joints3d"] = base["joints3d"] + np.array([0.01, 0.0, 0.0])
+    result = write(tmp_path, "their_result.npz", _npz_bytes(tmp_path, **shifted))
+    code, out, err = run(capsys, "evaluate", "--truth", truth, "--result", result)
+    assert code == 0, err
+    assert json.JSONDecoder().raw_decode(out)[0]["mpjpe_mm"] == pytest.approx(10.0)
 
 
 def test_evaluate_result_of_another_skeleton(good, capsys):

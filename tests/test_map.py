@@ -98,10 +98,33 @@ def test_bad_observations_raise_input_error(walk, walk_obs):
                            confidence=obs.confidence, init=obs.init)
     with pytest.raises(InputError, match="no_such_joint"):
         map_backend.track(bundle, unknown)
+    few = obs.confidence.copy()
+    few[:, 3:] = 0.0
+    unplaceable = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
+                               uv=obs.uv, confidence=few, init=None)
+    with pytest.raises(InputError, match="init.*4 visible keypoints"):
+        map_backend.init(bundle, unplaceable)
+
+
+def test_without_init_the_root_is_placed_from_the_image(walk, walk_obs):
+    """No ``init`` in the observations (the spec makes it optional): frame 0's root comes from the PnP
+    placement of the training poses, and the track is as good as with the file's init."""
+    bundle, _ = walk
+    obs, truth = walk_obs
+    # Frame 0 without its keypoints: the placement uses the first frame that has them.
+    uv, conf = obs.uv.copy(), obs.confidence.copy()
+    uv[0], conf[0] = np.nan, 0.0
     no_init = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
-                           uv=obs.uv, confidence=obs.confidence, init=None)
-    with pytest.raises(InputError, match="init"):
-        map_backend.init(bundle, no_init)
+                           uv=uv, confidence=conf, init=None)
+    model = map_backend.init(bundle, no_init, config=FAST).model
+    position, _ = bundle.skeleton.root_pose_from_channels(model.root_init)
+    # A walker moves ~4 cm between frames 0 and 1; the placement is measured within a few cm of the truth.
+    assert np.linalg.norm(position - truth.root[0, :3]) < 0.15
+    with_init = Observations(fps=obs.fps, image_size=obs.image_size, camera=obs.camera, keypoints=obs.keypoints,
+                             uv=uv, confidence=conf, init=obs.init)
+    placed = evaluate(truth, map_backend.track(bundle, no_init, config=FAST))["mpjpe_mm"]
+    given = evaluate(truth, map_backend.track(bundle, with_init, config=FAST))["mpjpe_mm"]
+    assert placed < given + 10.0, (placed, given)
 
 
 def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, walk_obs):

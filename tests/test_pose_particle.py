@@ -271,8 +271,10 @@ def test_bad_input(golf):
     state = pp.init(bundle, obs, config=config(n_particles=50))
     with pytest.raises(InputError, match="expected uv"):
         pp.step(state, obs.uv[0, :3], obs.confidence[0])
-    with pytest.raises(InputError, match="init"):
-        pp.track(bundle, dataclasses.replace(obs, init=None), n_particles=50)
+    # Without init the root is placed from the image, which needs a frame with 4 visible keypoints.
+    unseen = np.zeros_like(obs.confidence)
+    with pytest.raises(InputError, match="init.*4 visible keypoints"):
+        pp.track(bundle, dataclasses.replace(obs, init=None, confidence=unseen), n_particles=50)
 
 
 def test_map_guided_proposal_runs(golf):

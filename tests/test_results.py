@@ -87,7 +87,6 @@ def _good_arrays():
     [
         (dict(format=np.str_("sgprob-result/2")), "format"),
         (dict(format=np.array(["sgprob-result/1"])), "format"),
-        (dict(format=None), "format"),
         (dict(joints3d=None), "joints3d"),
         (dict(root=None), "root"),
         (dict(backend=None), "backend"),
@@ -114,6 +113,34 @@ def test_load_rejects_with_field(tmp_path, change, field):
         load_result(path)
     assert info.value.field == field, str(info.value)
     assert "bad.npz" in str(info.value)
+
+
+def test_load_accepts_a_file_written_to_the_spec_table(tmp_path):
+    """The spec's table has no ``format`` key: a file another program writes to it loads."""
+    arrays = _good_arrays()
+    del arrays["format"]
+    back = load_result(_save_raw(tmp_path / "spec.npz", **arrays))
+    np.testing.assert_array_equal(back.joints3d, arrays["joints3d"])
+    assert back.backend == "map"
+
+
+def test_load_truth_needs_only_joint_names_and_joints3d(tmp_path):
+    arrays = _good_arrays()
+    path = _save_raw(tmp_path / "truth.npz", joint_names=arrays["joint_names"], joints3d=arrays["joints3d"])
+    with pytest.raises(FormatError) as info:
+        load_result(path)                              # as a result it lacks backend, prior and root
+    assert info.value.field == "backend"
+    truth = load_result(path, truth=True)
+    assert truth.backend == "truth" and truth.prior == "none" and np.isnan(truth.root).all()
+    assert evaluate(truth, make_result(quantiles=True))["mpjpe_mm"] >= 0
+    # What is there is still checked.
+    bad = _save_raw(tmp_path / "bad_truth.npz", joint_names=arrays["joint_names"], joints3d=arrays["joints3d"][..., :2])
+    with pytest.raises(FormatError) as info:
+        load_result(bad, truth=True)
+    assert info.value.field == "joints3d"
+    with pytest.raises(FormatError) as info:
+        load_result(_save_raw(tmp_path / "no_joints.npz", joint_names=arrays["joint_names"]), truth=True)
+    assert info.value.field == "joints3d"
 
 
 def test_load_rejects_damaged_and_foreign_files(tmp_path):

@@ -27,7 +27,8 @@ test; the wide search matters in the fast golf downswing, where the constant-vel
 far off and the posterior drops by tens of nats (docs/tracking.md has the counts).
 
 Frames 0 and 1 have no (or only a first-order) dynamics: every training pose is fitted to the image
-by adjusting the root only (starting from the observation file's ``init`` root pose, or from frame 0),
+by adjusting the root only (starting from the observation file's ``init`` root pose - without one, from
+:func:`root_from_image` - or from frame 0),
 and the local search runs from the best few (``init_candidates``); the best end point is kept. Frames
 where every keypoint is missing are predicted from the dynamics (pulled onto the prior by the local
 search) and flagged in ``TrackingResult.extras['missing_frames']``. Without a prior each frame is one L-BFGS run from the
@@ -61,7 +62,7 @@ from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout
 
 __all__ = ["FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
-           "laplace_state_moments", "step", "track"]
+           "laplace_state_moments", "root_from_image", "step", "track"]
 
 
 @dataclass(frozen=True)
@@ -186,16 +187,18 @@ def _keypoint_indices(skeleton, names) -> np.ndarray:
 def init(bundle, observations, use_prior: bool = True, config: MapConfig | None = None) -> MapState:
     """Build the tracker for ``observations`` (camera, keypoint names, root init) and a prior bundle.
 
-    Raises InputError for keypoint names unknown to the skeleton, or when the observations carry no
-    ``init`` root pose (the MAP tracker does not search over the root's initial placement).
+    Without an ``init`` root pose in the observations, the root is placed from the image
+    (:func:`root_from_image`). Raises InputError for keypoint names unknown to the skeleton.
     """
     config = config or MapConfig()
     prior, skeleton, layout, train_y = _bundle_parts(bundle)
     kidx = _keypoint_indices(skeleton, observations.keypoints)
     if observations.init is None:
-        raise InputError("the observations have no 'init' root pose; the MAP tracker needs one for frame 0")
-    root_init = np.asarray(skeleton.root_channels_from_pose(observations.init.root_position,
-                                                            observations.init.root_rvec), dtype=float)
+        root_init = root_from_image(skeleton, layout, observations.camera, kidx, train_y, observations.uv,
+                                    observations.confidence)
+    else:
+        root_init = np.asarray(skeleton.root_channels_from_pose(observations.init.root_position,
+                                                                observations.init.root_rvec), dtype=float)
     D = train_y.shape[1]
     if len(layout.pose_names) != D:
         raise InputError(f"the bundle's layout has {len(layout.pose_names)} pose angles, "
@@ -214,6 +217,34 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
                      sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, likelihood)
     return MapState(model)
+
+
+def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, confidence) -> np.ndarray:
+    """Root channels ``(6,)`` for frame 0 from the image alone, for observations without ``init``.
+
+    Every training pose, as a rigid body about its root, is placed by perspective-n-point
+    (:meth:`Camera.body_pose`) on the first frame with at least 4 visible keypoints; the placement of
+    least reprojection error is kept. It is only the start of frame 0's search, which then fits the root of
+    every training pose from it. ``uv (T, K, 2)`` (NaN where missing), ``confidence (T, K)``.
+    """
+    visible = np.isfinite(uv).all(axis=-1) & (confidence > 0)
+    usable = np.flatnonzero(visible.sum(axis=1) >= 4)
+    if usable.size == 0:
+        raise InputError("the observations have no 'init' root pose, and no frame has the 4 visible keypoints "
+                         "that placing the root from the image needs")
+    t = int(usable[0])
+    seen = visible[t]
+    origin = skeleton.root_channels_from_pose(np.zeros(3), np.zeros(3))
+    bodies = skeleton.forward(layout.join(np.broadcast_to(origin, (len(train_y), 6)), train_y))
+    best = None
+    for body in bodies[:, np.asarray(keypoint_indices)[seen]]:
+        pose = camera.body_pose(body, uv[t, seen])
+        if pose is not None and (best is None or pose[2] < best[2]):
+            best = pose
+    if best is None:
+        raise InputError(f"the observations have no 'init' root pose, and no training pose could be placed "
+                         f"in front of the camera on frame {t}")
+    return np.asarray(skeleton.root_channels_from_pose(best[1], best[0]), dtype=float)
 
 
 # ---------------------------------------------------------------------------- optimisation

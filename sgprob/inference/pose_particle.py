@@ -22,7 +22,8 @@ Model (a Feynman-Kac model with the structure of paper eqs. 8-11: dynamics x pot
   potential below keeps it near 0); without a prior, constant velocity on y (eq. 11);
 - potential of frame t: the reprojection likelihood (eq. 12) times the pose prior
   ``N(δ; 0, I) N(x; 0, I)`` (= ``PosePrior(variance_weight=0)`` evaluated at θ(φ)).
-- frame 0: ``G_0 ~ N(G_init, init_sigma_G)`` around the observation file's ``init`` root pose.
+- frame 0: ``G_0 ~ N(G_init, init_sigma_G)`` around the observation file's ``init`` root pose
+  (without one, :func:`sgprob.inference.map.root_from_image`'s placement).
 
 Proposal. Frame t ≥ 1: the dynamics (bootstrap filter), optionally a mixture in which a fraction
 ``map_fraction`` of the particles draw their (G, x) block from ``N(φ_MAP, (map_spread · σ)²)`` around the
