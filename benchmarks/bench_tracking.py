@@ -77,8 +77,10 @@ def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, se
         started = time.perf_counter()
         model = SGPLVM() if kind.startswith("sgplvm") else PPCA()
         prior = model.fit(poses, latent_dim=LATENT_DIM[kind], rng=seed)
+        # The meta that sgprob.training.train_prior writes: the trackers' RootDrift comes from it.
         bundles[kind] = PriorBundle(prior, motion.skeleton, layout, poses,
-                                    {"fit_s": time.perf_counter() - started})
+                                    {"fit_s": time.perf_counter() - started, "frames": frames,
+                                     "fps": float(motion.fps), "training_root": layout.split(motion.channels[frames])[0]})
     return bundles
 
 

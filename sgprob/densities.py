@@ -33,6 +33,7 @@ __all__ = [
     "ParameterLayout",
     "PosePrior",
     "ReprojectionLikelihood",
+    "RootDrift",
     "SecondOrderDynamics",
     "dynamics_sigmas",
     "frame_layout",
@@ -626,6 +627,55 @@ def dynamics_sigmas(poses_G, poses_y, scale: float = 2.0, floor_G=(0.005, 0.01),
     return np.maximum(scale * rms(G), floor), np.maximum(scale * rms(y), floor_y)
 
 
+class RootDrift:
+    """The exemplar's mean root velocity, in the root's own frame: where a damped root velocity decays to.
+
+    The constant-velocity dynamics damp the root's velocity (κ < 1) so that a velocity the image does not
+    observe - the depth, seen from one camera - cannot integrate into a drift. Damped toward zero, though,
+    the prediction also holds back a walker, whose root travels at ~1.3 m/s (the oblique walks' depth then
+    lagged by 0.5-0.8 m, docs/tracking.md, "The exemplar's root velocity"). Damped toward the velocity the
+    exemplar moved at, in the root's frame (a walker walks forward; a golfer's root stays nearly put: 0.08
+    m/s), the prediction keeps a walker walking and still lets an unobserved velocity decay.
+
+    ``velocity (3,)``: metres per second along the root frame's axes. :meth:`from_exemplar` measures it.
+    """
+
+    def __init__(self, skeleton, velocity):
+        velocity = np.asarray(velocity, dtype=float)
+        if velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
+            raise InputError(f"velocity must be 3 finite numbers (m/s), got {velocity!r}")
+        self.skeleton = skeleton
+        self.velocity = velocity
+
+    @classmethod
+    def from_exemplar(cls, skeleton, root_channels, times) -> RootDrift:
+        """From the exemplar's root channels ``(N, 6)`` at ``times (N,)`` seconds (increasing, N >= 2): the
+        mean over consecutive pairs of ``R_iᵀ (p_{i+1} − p_i) / (t_{i+1} − t_i)`` (``R_i``, ``p_i``: the root's
+        world rotation and position at frame i)."""
+        G = np.asarray(root_channels, dtype=float)
+        t = np.asarray(times, dtype=float)
+        if G.ndim != 2 or G.shape[1] != 6 or t.shape != (len(G),) or len(G) < 2:
+            raise InputError(f"expected root channels (N >= 2, 6) and times (N,), got {G.shape} and {t.shape}")
+        dt = np.diff(t)
+        if not np.all(np.isfinite(G)) or not np.all(np.isfinite(dt) & (dt > 0)):
+            raise InputError("root channels must be finite and times strictly increasing")
+        position, rotation = skeleton.root_frame_from_channels(G)
+        local = np.einsum("nji,nj->ni", rotation[:-1], np.diff(position, axis=0) / dt[:, None])
+        return cls(skeleton, local.mean(axis=0))
+
+    def per_frame(self, G, dt: float) -> np.ndarray:
+        """``(…, 6)``: the change of the root channels ``G (…, 6)`` over ``dt`` seconds at the drift
+        velocity (rotations unchanged)."""
+        G = np.asarray(G, dtype=float)
+        _, rotation = self.skeleton.root_frame_from_channels(G)
+        step = float(dt) * rotation @ self.velocity                    # (…, 3) world metres
+        axis = self.skeleton.root_translation_axis
+        out = np.zeros(G.shape)
+        moves = axis >= 0
+        out[..., moves] = step[..., axis[moves]]
+        return out
+
+
 class SecondOrderDynamics:
     """Constant-velocity Gaussian dynamics on G and y (paper eq. 11).
 
@@ -636,7 +686,8 @@ class SecondOrderDynamics:
     ``damping_G`` (scalar or ``(6,)``), ``damping_y`` (κ, default 1 = the paper) shrink the velocity of the
     prediction, ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2})``. With κ = 1 a constant velocity costs nothing, so a velocity the
     image does not observe (the root's depth, seen from one camera) persists and integrates into a
-    drift of metres; κ < 1 lets such a velocity decay.
+    drift of metres; κ < 1 lets such a velocity decay - toward zero, or toward ``drift`` ((6,) per frame, for
+    G: the :class:`RootDrift` of the exemplar), ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2}) + (1 − κ) drift``.
 
     Parameters
     ----------
@@ -649,7 +700,7 @@ class SecondOrderDynamics:
     """
 
     def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout, damping_G=1.0,
-                 damping_y: float = 1.0):
+                 damping_y: float = 1.0, drift=None):
         sl_G, sl_y, _ = _blocks(params)
         self.params = params
         self.dim = params.size
@@ -675,6 +726,11 @@ class SecondOrderDynamics:
         self._precision = 1.0 / sigma ** 2
         self.mean_theta = prev1.copy()
         self.mean_theta[self._gy] = prev1[self._gy] + kappa * (prev1[self._gy] - prev2[self._gy])
+        if drift is not None:
+            drift = np.asarray(drift, dtype=float)
+            if drift.shape != (6,) or not np.all(np.isfinite(drift)):
+                raise InputError(f"drift must be 6 finite numbers (the root channels' change per frame), got {drift!r}")
+            self.mean_theta[sl_G] += (1.0 - kappa[:6]) * drift
 
     @property
     def mean(self) -> np.ndarray:

@@ -11,6 +11,7 @@ from sgprob.densities import (
     FramePosterior,
     PosePrior,
     ReprojectionLikelihood,
+    RootDrift,
     SecondOrderDynamics,
     _ColumnKinematics,
     _KeypointKinematics,
@@ -238,6 +239,47 @@ def test_dynamics_value_gradient_mean():
         SecondOrderDynamics(prev1, prev2, sG, -1.0, params)
     with pytest.raises(InputError):
         SecondOrderDynamics(prev1, prev2, np.ones(5), 0.1, params)
+
+
+def test_dynamics_velocity_decays_toward_the_drift():
+    params = frame_layout(4, 2)
+    rng = np.random.default_rng(3)
+    prev2, prev1 = rng.standard_normal((2, params.size))
+    drift = np.r_[0.04, -0.01, 0.02, 0.0, 0.0, 0.0]
+    kappa = np.r_[0.5, 0.5, 0.5, 1.0, 1.0, 1.0]
+    dyn = SecondOrderDynamics(prev1, prev2, 0.02, 0.1, params, damping_G=kappa, drift=drift)
+    np.testing.assert_allclose(dyn.mean[:6], prev1[:6] + kappa * (prev1[:6] - prev2[:6]) + (1 - kappa) * drift)
+    np.testing.assert_allclose(dyn.mean[6:], 2 * prev1[6:10] - prev2[6:10])     # the pose has no drift
+    # Undamped (κ = 1, the paper's) the drift has no effect.
+    np.testing.assert_allclose(SecondOrderDynamics(prev1, prev2, 0.02, 0.1, params, drift=drift).mean,
+                               SecondOrderDynamics(prev1, prev2, 0.02, 0.1, params).mean)
+    with pytest.raises(InputError, match="drift"):
+        SecondOrderDynamics(prev1, prev2, 0.02, 0.1, params, damping_G=kappa, drift=np.ones(5))
+
+
+def test_root_drift_from_a_walking_exemplar(walk_prior):
+    """A root walking at 1.2 m/s along its own z axis, turned 40° about the vertical: the drift recovers
+    the velocity in the root's frame, and one frame of drift moves the root by that velocity in its frame."""
+    from scipy.spatial.transform import Rotation
+
+    skeleton = walk_prior[3][0]
+    times = np.arange(20) / 30.0
+    rvec = Rotation.from_euler("y", 40, degrees=True).as_rotvec()
+    R = Rotation.from_rotvec(rvec).as_matrix()
+    v_local = np.array([0.0, 0.0, 1.2])
+    positions = np.array([0.3, 0.9, -1.0]) + times[:, None] * (R @ v_local)
+    G = skeleton.root_channels_from_pose(positions, np.broadcast_to(rvec, (20, 3)))
+    drift = RootDrift.from_exemplar(skeleton, G, times)
+    np.testing.assert_allclose(drift.velocity, v_local, atol=1e-9)
+    step = drift.per_frame(G[3], 1 / 30.0)
+    np.testing.assert_allclose(skeleton.root_frame_from_channels(G[3] + step)[0] - positions[3], R @ v_local / 30.0,
+                               atol=1e-12)
+    np.testing.assert_allclose(step, G[4] - G[3], atol=1e-12)      # rotation channels unchanged
+    assert drift.per_frame(G[:5], 0.1).shape == (5, 6)
+    with pytest.raises(InputError, match="increasing"):
+        RootDrift.from_exemplar(skeleton, G, times[::-1])
+    with pytest.raises(InputError):
+        RootDrift.from_exemplar(skeleton, G[:1], times[:1])
 
 
 def test_dynamics_sigmas_from_second_differences():

@@ -18,6 +18,25 @@ def _exact_update(m, S, H, R, obs):
     return P @ (np.linalg.solve(S, m) + H.T @ np.linalg.solve(R, obs)), P
 
 
+def test_prediction_offset_shifts_the_prediction_and_not_the_history():
+    """``z_t = A h + b + w``: the prediction moves by b, and a frame observed b further along updates the
+    history exactly as the same frame without the offset."""
+    rng = np.random.default_rng(4)
+    n = 3
+    h = GaussianHistory.start(rng.standard_normal(n), np.eye(n))
+    h = h.update(h.transition(0.5), 0.1 * np.eye(n), rng.standard_normal(n), 0.5 * np.eye(n))
+    A, Q, b = h.transition(0.5), 0.2 * np.eye(n), np.array([0.3, -0.1, 0.05])
+    m, S = h.predict(A, Q)
+    mb, Sb = h.predict(A, Q, b)
+    np.testing.assert_allclose(mb, m + b)
+    np.testing.assert_allclose(Sb, S)
+    mean_t, cov_t = rng.standard_normal(n), 0.3 * np.eye(n)
+    plain = h.update(A, Q, mean_t, cov_t)
+    shifted = h.update(A, Q, mean_t + b, cov_t, offset=b)
+    np.testing.assert_allclose(shifted.mean[n:], plain.mean[n:], atol=1e-12)
+    np.testing.assert_allclose(shifted.cov, plain.cov, atol=1e-12)
+
+
 def test_gaussian_history_is_the_kalman_filter_on_a_linear_gaussian_model():
     rng = np.random.default_rng(0)
     n, kappa, T = 3, 0.6, 7

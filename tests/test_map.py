@@ -106,6 +106,40 @@ def test_bad_observations_raise_input_error(walk, walk_obs):
         map_backend.init(bundle, unplaceable)
 
 
+def test_the_exemplar_drift_comes_from_the_bundle_meta(walk, walk_obs, cmu_dir):
+    """A bundle from sgprob.training carries its exemplar's root: the dynamics then damp the root velocity
+    toward the walker's (~1.25 m/s forward); a hand-built bundle without it, or the config, damps to zero."""
+    from sgprob.training import train_prior
+
+    bundle, motion = walk
+    obs, _ = walk_obs
+    assert map_backend.init(bundle, obs, config=FAST).model.drift is None       # no meta
+    trained = train_prior(motion, 0, 140, 30, kind="pca", latent_dim=2)
+    drift = map_backend.init(trained, obs, config=FAST).model.drift
+    assert 1.1 < np.linalg.norm(drift.velocity) < 1.4
+    assert map_backend.init(trained, obs, config=replace(FAST, exemplar_drift=False)).model.drift is None
+    # Frame 2's prediction moves the root on by (1 − κ) of the drift.
+    state = map_backend.init(trained, obs, config=FAST)
+    for t in range(2):
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+    model = state.model
+    with_drift = map_backend.frame_posterior(model, obs.uv[2], obs.confidence[2], state.history).components[-1]
+    without = map_backend.frame_posterior(replace(model, drift=None), obs.uv[2], obs.confidence[2],
+                                          state.history).components[-1]
+    G1 = state.history[-1][model.params.slices["G"]]
+    np.testing.assert_allclose(with_drift.mean[:6] - without.mean[:6],
+                               (1 - model.damping_G) * drift.per_frame(G1, 1 / obs.fps), atol=1e-12)
+    # The Gaussian history (MCMC default, history="laplace") predicts with the same drift at its mean root.
+    from sgprob.inference.history import GaussianHistory
+
+    n = model.params.slices["y"].stop
+    z = np.r_[state.history[-1][:n], state.history[-2][:n]]
+    gaussian = GaussianHistory(z, 1e-4 * np.eye(2 * n), n)
+    prediction, _, _, offset = map_backend.gaussian_dynamics(model, gaussian, state.history[-1])
+    np.testing.assert_allclose(offset[:6], (1 - model.damping_G) * drift.per_frame(G1, 1 / obs.fps), atol=1e-12)
+    np.testing.assert_allclose(prediction.mean_theta[:n], with_drift.mean_theta[:n], atol=1e-9)
+
+
 def test_without_init_the_root_is_placed_from_the_image(walk, walk_obs):
     """No ``init`` in the observations (the spec makes it optional): frame 0's root comes from the PnP
     placement of the training poses, and the track is as good as with the file's init."""

@@ -131,6 +131,28 @@ def test_root_pose_round_trip(which, request):
     np.testing.assert_allclose(g1, G[0], atol=1e-12)
 
 
+@pytest.mark.parametrize("which", ["walk", "golf", "random"])
+def test_root_frame_and_translation_axes(which, request):
+    """The root's rotation matrix is the skeleton's own (forward kinematics), and each translation channel moves
+    the root along its world axis by its own change."""
+    sk = random_skeleton(4) if which == "random" else request.getfixturevalue(which).skeleton
+    rng = np.random.default_rng(8)
+    G = sk.root_channels_from_pose(rng.normal(0, 1, (4, 3)), Rotation.random(4, random_state=2).as_rotvec())
+    position, R = sk.root_frame_from_channels(G)
+    X = np.zeros((4, sk.n_channels))
+    X[:, sk.root_channel_index] = G
+    P, Rw = sk.forward(X, rotations=True)
+    np.testing.assert_allclose(position, P[:, 0], atol=1e-12)
+    np.testing.assert_allclose(R, Rw[:, 0], atol=1e-12)
+    axis = sk.root_translation_axis
+    assert sorted(axis[axis >= 0].tolist()) == [0, 1, 2] and (axis < 0).sum() == 3
+    for k in np.flatnonzero(axis >= 0):
+        moved = G.copy()
+        moved[:, k] += 0.3
+        np.testing.assert_allclose(sk.root_frame_from_channels(moved)[0] - position, 0.3 * np.eye(3)[axis[k]][None].repeat(4, 0),
+                                   atol=1e-12)
+
+
 def test_root_pose_from_real_channels(walk):
     sk = walk.skeleton
     G = walk.channels[:, sk.root_channel_index]

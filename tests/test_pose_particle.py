@@ -123,7 +123,11 @@ def test_log_transition_is_the_dynamics_density(golf):
     propose, log_transition = pp._dynamics_proposal(model, 5, None, 0.0)
     new = propose(particles, prev, rng)
     ancestors = rng.permutation(n)
-    mean = (particles + model.damping * (particles - prev))[ancestors]
+    mean = particles + model.damping * (particles - prev)
+    # The root's velocity decays toward the exemplar's (the golf bundle carries its training root).
+    assert model.drift is not None
+    mean[:, sl["G"]] += (1 - model.damping[sl["G"]]) * model.drift.per_frame(particles[:, sl["G"]], model.frame_time)
+    mean = mean[ancestors]
     z = (new - mean) / model.sigma
     log_n = lambda cols: -0.5 * np.sum(z[:, cols] ** 2, 1) - np.sum(np.log(model.sigma[cols])) \
         - 0.5 * len(cols) * np.log(2 * np.pi)

@@ -3,13 +3,13 @@
 Eq. 9 conditions frame t on the previous frames' *estimates*; an error of the track then enters every
 later frame as certain. Here the history is a Gaussian instead: with ``z = [G, y]`` (the dynamics'
 state, n values) and the history ``h = (z_{t−1}, z_{t−2}) ~ N(μ_h, P_h)`` given the images so far, the
-second-order dynamics ``z_t = A h + w``, ``w ~ N(0, Q)`` (eq. 11; ``A = [(1+κ) I, −κ I]``) give the
-prediction ``N(z_t; A μ_h, A P_h Aᵀ + Q)``, which replaces the dynamics term of frame t's posterior
+second-order dynamics ``z_t = A h + b + w``, ``w ~ N(0, Q)`` (eq. 11; ``A = [(1+κ) I, −κ I]``, b the
+damped velocity's drift, :class:`~sgprob.densities.RootDrift`) give the prediction ``N(z_t; A μ_h + b, A P_h Aᵀ + Q)``, which replaces the dynamics term of frame t's posterior
 (:class:`~sgprob.densities.GaussianPrediction`). After frame t is sampled, the moments of its draws of
 z_t (mean μ_t, covariance P_t) update the history to ``(z_t, z_{t−1})``: the image and the pose prior
 depend on z_t (and x_t) only, so given z_t the history keeps its Gaussian conditional, and
 
-    E[h | I_t]      = μ_h + K (μ_t − m),           K = P_h Aᵀ S⁻¹,  m = A μ_h,  S = A P_h Aᵀ + Q
+    E[h | I_t]      = μ_h + K (μ_t − m),           K = P_h Aᵀ S⁻¹,  m = A μ_h + b,  S = A P_h Aᵀ + Q
     Cov(h | I_t)    = P_h − K S Kᵀ + K P_t Kᵀ
     Cov(h, z_t|I_t) = K P_t.
 
@@ -78,14 +78,14 @@ class GaussianHistory:
         older = np.zeros((self.n, (self.frames - 2) * self.n))
         return np.hstack([eye + np.diag(kappa), -np.diag(kappa), older])
 
-    def predict(self, A, noise_cov) -> tuple[np.ndarray, np.ndarray]:
-        """Mean ``(n,)`` and covariance ``(n, n)`` of ``z_t = A h + w``, ``w ~ N(0, noise_cov)``."""
-        return A @ self.mean, A @ self.cov @ A.T + noise_cov
+    def predict(self, A, noise_cov, offset=0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``(n,)`` and covariance ``(n, n)`` of ``z_t = A h + offset + w``, ``w ~ N(0, noise_cov)``."""
+        return A @ self.mean + offset, A @ self.cov @ A.T + noise_cov
 
-    def update(self, A, noise_cov, mean_t, cov_t) -> GaussianHistory:
+    def update(self, A, noise_cov, mean_t, cov_t, offset=0.0) -> GaussianHistory:
         """The history ``(z_t, z_{t−1}, …)`` (at most ``window`` frames) given frame t's posterior moments
-        ``mean_t (n,)``, ``cov_t (n, n)``."""
-        m, S = self.predict(A, noise_cov)
+        ``mean_t (n,)``, ``cov_t (n, n)``; ``A``, ``noise_cov``, ``offset``: the prediction's, as in :meth:`predict`."""
+        m, S = self.predict(A, noise_cov, offset)
         gain = np.linalg.solve(S, A @ self.cov).T                  # P_h Aᵀ S⁻¹ (S and P_h are symmetric)
         mean_h = self.mean + gain @ (mean_t - m)
         cov_h = self.cov - gain @ S @ gain.T + gain @ cov_t @ gain.T

@@ -14,8 +14,8 @@ The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + Second
 
 1. predicts ``[Ĝ, ŷ]`` with the constant-velocity dynamics and ``x̂ = argmin_x L(x, ŷ)``;
 2. builds several starts: ``(Ĝ, ŷ, x̂)``, ``(Ĝ, ŷ, x_{t−1})``, the latent extrapolation
-   ``2x_{t−1} − x_{t−2}`` and the training latents nearest to ``x_{t−1}`` (with ``y = f(x)``),
-   ranked by the posterior (one batched evaluation);
+   ``2x_{t−1} − x_{t−2}`` and the training latents nearest to ``x_{t−1}`` (by default all of them, with
+   ``y = f(x)``), ranked by the posterior (one batched evaluation);
 3. **local search**: Levenberg-Marquardt from the best start with the Gauss-Newton curvature of the
    posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~5-15 evaluations;
 4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
@@ -53,6 +53,7 @@ from sgprob.densities import (
     GaussianPrediction,
     PosePrior,
     ReprojectionLikelihood,
+    RootDrift,
     SecondOrderDynamics,
     frame_layout,
     per_root_channel,
@@ -61,7 +62,7 @@ from sgprob.errors import InputError
 from sgprob.inference.history import GaussianHistory
 from sgprob.logdensity import ParameterLayout
 
-__all__ = ["FrameEstimate", "MapConfig", "MapModel", "MapState", "gaussian_dynamics", "init",
+__all__ = ["FrameEstimate", "MapConfig", "MapModel", "MapState", "exemplar_drift", "gaussian_dynamics", "init",
            "laplace_state_moments", "root_from_image", "step", "track"]
 
 
@@ -76,8 +77,15 @@ class MapConfig:
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
         ``damping_G`` is one value for the six root channels or a pair ``(translation, rotation)``.
-    n_neighbours: training latents nearest to x_{t−1} added as starts. n_starts: starts optimised
-        by the wide search (the best-ranked ones, the local search's included).
+    exemplar_drift: the damped root velocity decays toward the exemplar's mean root velocity in the root's
+        frame (:class:`~sgprob.densities.RootDrift`, from the bundle's ``meta['training_root']``,
+        ``meta['frames']`` and ``meta['fps']``, which ``sgprob train`` writes) instead of toward zero;
+        a bundle without them, or ``False``, damps toward zero (docs/tracking.md, "The exemplar's root
+        velocity").
+    n_neighbours: training latents nearest to x_{t−1} added as starts (35: every one of a default
+        35-pose model; with 3, golf-az45 was 150-167 mm instead of 61-71, docs/tracking.md, "Every training
+        latent a start"). n_starts: starts optimised by the wide search (the best-ranked ones, the local
+        search's included).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
     maxiter: L-BFGS iterations per frame without a prior. init_root_iters: iterations of the root-only
@@ -103,7 +111,8 @@ class MapConfig:
     first_frame_sigma_scale: float = 3.0
     damping_G: float | tuple[float, float] = 0.5
     damping_y: float = 1.0
-    n_neighbours: int = 3
+    exemplar_drift: bool = True
+    n_neighbours: int = 35
     n_starts: int = 4
     variance_weight: float = 0.5
     maxiter: int = 60
@@ -139,6 +148,8 @@ class MapModel:
     root_init: np.ndarray
     config: MapConfig
     likelihood: ReprojectionLikelihood | None = None
+    drift: RootDrift | None = None      # where the damped root velocity decays to (None: zero)
+    frame_time: float = 1.0 / 30.0      # seconds between frames (the observations' 1 / fps)
 
 
 @dataclass
@@ -214,9 +225,26 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     likelihood = ReprojectionLikelihood(skeleton, layout, observations.camera, kidx, np.full((len(kidx), 2), np.nan),
                                         np.zeros(len(kidx)), sigma=config.sigma_px, robust=config.robust,
                                         params=params)
+    drift = exemplar_drift(bundle) if config.exemplar_drift else None
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
-                     sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, likelihood)
+                     sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, likelihood, drift,
+                     1.0 / float(observations.fps))
     return MapState(model)
+
+
+def exemplar_drift(bundle) -> RootDrift | None:
+    """The :class:`RootDrift` of the bundle's exemplar (``meta['training_root']`` at ``meta['frames'] /
+    meta['fps']`` seconds), or None when its meta lacks them (e.g. a bundle built by hand)."""
+    meta = getattr(bundle, "meta", None) or {}
+    if not all(k in meta for k in ("training_root", "frames", "fps")):
+        return None
+    return RootDrift.from_exemplar(bundle.skeleton, meta["training_root"],
+                                   np.asarray(meta["frames"], dtype=float) / float(meta["fps"]))
+
+
+def _drift_step(model: MapModel, G) -> np.ndarray | None:
+    """The drift of the root channels over one frame from ``G (6,)``, or None without a drift."""
+    return None if model.drift is None else model.drift.per_frame(G, model.frame_time)
 
 
 def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, confidence) -> np.ndarray:
@@ -274,8 +302,10 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
         # With one previous frame prev2 = prev1: a zero velocity, whatever the damping.
         prev2 = history[-2] if len(history) >= 2 else history[-1]
         sigma_G, sigma_y = _dynamics_sigmas(model, len(history))
+        # A velocity (two previous frames) decays toward the drift; frame 1 predicts no motion.
+        drift = _drift_step(model, history[-1][model.params.slices["G"]]) if len(history) >= 2 else None
         components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, model.damping_G,
-                                              cfg.damping_y))
+                                              cfg.damping_y, drift))
     components.extend(extra_components)
     return FramePosterior(components)
 
@@ -290,15 +320,20 @@ def _dynamics_sigmas(model: MapModel, previous_frames: int) -> tuple:
 def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tuple:
     """The dynamics term of the next frame with the Gaussian ``history`` integrated out (eq. 11 with
     the model's σ and damping; after one frame the looser zero-velocity dynamics of frame 1) ->
-    ``(GaussianPrediction, A, Q)``; ``A`` and ``Q`` are what :meth:`GaussianHistory.update` needs.
+    ``(GaussianPrediction, A, Q, b)``; ``A``, ``Q`` and the offset ``b`` are what :meth:`GaussianHistory.update`
+    needs. ``b`` is the damped velocity's drift, taken at the history's mean root.
     ``template``: a θ whose latent fills the prediction's ``mean_theta``."""
     cfg = model.config
     n = model.params.slices["y"].stop
     kappa = np.r_[model.damping_G, np.full(n - 6, cfg.damping_y)]
     noise = np.diag(np.r_[_dynamics_sigmas(model, history.frames)] ** 2)
     A = history.transition(kappa)
-    mean, cov = history.predict(A, noise)
-    return GaussianPrediction(mean, cov, model.params, template), A, noise
+    offset = np.zeros(n)
+    drift = _drift_step(model, history.mean[:6]) if history.frames >= 2 else None
+    if drift is not None:
+        offset[:6] = (1.0 - kappa[:6]) * drift
+    mean, cov = history.predict(A, noise, offset)
+    return GaussianPrediction(mean, cov, model.params, template), A, noise, offset
 
 
 def laplace_state_moments(posterior: FramePosterior, theta, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -479,7 +514,7 @@ def step(state: MapState, uv, confidence) -> MapState:
     laplace = cfg.history == "laplace" and model.prior is not None
     dynamics = None
     if laplace and state.gaussian is not None:
-        dynamics, A, noise = gaussian_dynamics(model, state.gaussian, history[-1])
+        dynamics, A, noise, offset = gaussian_dynamics(model, state.gaussian, history[-1])
     posterior = frame_posterior(model, uv, confidence, history, dynamics=dynamics)
     likelihood, components = posterior.components[0], posterior.components
     missing = likelihood.n_visible == 0
@@ -507,7 +542,8 @@ def step(state: MapState, uv, confidence) -> MapState:
     gaussian = state.gaussian
     if laplace:
         moments = laplace_state_moments(posterior, theta, model.params.slices["y"].stop)
-        gaussian = GaussianHistory.start(*moments) if gaussian is None else gaussian.update(A, noise, *moments)
+        gaussian = GaussianHistory.start(*moments) if gaussian is None else \
+            gaussian.update(A, noise, *moments, offset=offset)
     estimate = FrameEstimate(theta, value, time.perf_counter() - started, missing, evals, wide)
     return replace(state, t=state.t + 1, history=(history + (theta,))[-2:], estimate=estimate,
                    n_evaluations=state.n_evaluations + evals, reference_logp=reference, gaussian=gaussian)

@@ -779,12 +779,12 @@ def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, confi
     smoothing = mcmc.spawn_generators(rng, len(jobs)) if config.lag > 0 else None
     for t, (job, r) in enumerate(zip(jobs, rngs)):
         if history is not None:
-            dynamics, A, noise = map_backend.gaussian_dynamics(model, history, job.theta_map)
+            dynamics, A, noise, offset = map_backend.gaussian_dynamics(model, history, job.theta_map)
             job = replace(job, history=(), extra=job.extra + (dynamics,), other_starts=(dynamics.mean_theta,))
         summary = _sample_job(job, r)
         moments = summary.theta_mean[:n], summary.state_cov
         history = (GaussianHistory.start(*moments, window=max(2, config.lag + 1)) if history is None
-                   else history.update(A, noise, *moments))
+                   else history.update(A, noise, *moments, offset=offset))
         out.append(summary)
         if config.lag > 0:
             # Frame t − lag now has `lag` later frames; at the end every frame still pending gets those there are.

@@ -17,8 +17,8 @@ under eq. 5, while the pose block is unit-scaled (in y the prior is 1-2 orders o
 than the image). Without a prior (``use_prior=False``) the pose block is y itself and there is no x.
 
 Model (a Feynman-Kac model with the structure of paper eqs. 8-11: dynamics x potentials):
-- dynamics, per particle history: damped constant velocity on G (``G_{t−1} + κ_G (G_{t−1} − G_{t−2})``,
-  noise ``sigma_G``) and on x (``κ_x``, ``sigma_x``), a random walk on δ (``sigma_delta``; the prior
+- dynamics, per particle history: damped constant velocity on G (``G_{t−1} + κ_G (G_{t−1} − G_{t−2})``
+  ``+ (1 − κ_G) drift``, the velocity decaying toward the exemplar's as in the MAP tracker, noise ``sigma_G``) and on x (``κ_x``, ``sigma_x``), a random walk on δ (``sigma_delta``; the prior
   potential below keeps it near 0); without a prior, constant velocity on y (eq. 11);
 - potential of frame t: the reprojection likelihood (eq. 12) times the pose prior
   ``N(δ; 0, I) N(x; 0, I)`` (= ``PosePrior(variance_weight=0)`` evaluated at θ(φ)).
@@ -162,6 +162,8 @@ class PFModel:
     ``params``: the layout of φ (the pose block holds δ with a prior, y without). ``sigma (dim,)``: the
     dynamics noise of every entry of φ; ``damping (dim,)``: κ per entry (0 for δ: a random walk).
     ``neutral_pose (D,)``: the mean training pose (frame 0's broad pose without a prior and without a guide).
+    ``drift``, ``frame_time``: the MAP tracker's (:class:`~sgprob.densities.RootDrift`, toward which the damped
+    root velocity decays, or None; seconds per frame).
     """
 
     skeleton: object
@@ -178,6 +180,8 @@ class PFModel:
     neutral_pose: np.ndarray
     latent_kde: tuple = None
     joint_channels: tuple[np.ndarray, np.ndarray] = field(default=None)
+    drift: object | None = None
+    frame_time: float = 1.0 / 30.0
 
 
 @dataclass
@@ -239,7 +243,8 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
     sigma = np.r_[sG, s_pose, s_x]
     init_sigma = per_root_channel(config.init_sigma_G, "config.init_sigma_G")
     model = PFModel(mm.skeleton, mm.layout, mm.camera, mm.keypoint_indices, prior, params, sigma, kappa,
-                    mm.root_init, init_sigma, config, mm.train_y.mean(axis=0))
+                    mm.root_init, init_sigma, config, mm.train_y.mean(axis=0), drift=mm.drift,
+                    frame_time=mm.frame_time)
     model.joint_channels = _joint_channel_map(model)
     if prior is not None:
         model.latent_kde = _latent_kde(model)
@@ -392,8 +397,12 @@ def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: 
 
     def propose(particles, previous, rng):
         # Frame 1 has one predecessor only: zero velocity.
-        prev2 = particles if (t == 1 or previous is None) else previous
+        first = t == 1 or previous is None
+        prev2 = particles if first else previous
         mean = particles + model.damping * (particles - prev2)
+        if model.drift is not None and not first:
+            G = particles[:, sl["G"]]
+            mean[:, sl["G"]] += (1.0 - model.damping[sl["G"]]) * model.drift.per_frame(G, model.frame_time)
         memo["mean"] = mean
         n = particles.shape[0]
         new = mean + sigma * rng.standard_normal(particles.shape)

@@ -495,9 +495,9 @@ class Skeleton:
             G[:, k] = ang[:, order.index(c.kind[1])] if c.is_rotation else t[:, c.axis]
         return G.reshape(shape + (6,))
 
-    def root_pose_from_channels(self, G):
+    def root_frame_from_channels(self, G):
         """Root channels ``(…, 6)`` (:attr:`root_channel_index` order) -> world position ``(…, 3)``
-        metres and rotation vector ``(…, 3)`` radians."""
+        metres and rotation matrix ``(…, 3, 3)`` of the root's frame."""
         idx = self.root_channel_index
         G = np.asarray(G, dtype=float)
         if G.shape[-1:] != (6,):
@@ -514,8 +514,21 @@ class Skeleton:
                 pos[:, c.axis] += flat[:, k]
         Cr = self._pre[0]
         R = Cr @ euler_matrix(order, ang) @ Cr.T
-        rvec = Rotation.from_matrix(R).as_rotvec()
-        return pos.reshape(G.shape[:-1] + (3,)), rvec.reshape(G.shape[:-1] + (3,))
+        return pos.reshape(G.shape[:-1] + (3,)), R.reshape(G.shape[:-1] + (3, 3))
+
+    def root_pose_from_channels(self, G):
+        """Root channels ``(…, 6)`` (:attr:`root_channel_index` order) -> world position ``(…, 3)``
+        metres and rotation vector ``(…, 3)`` radians."""
+        pos, R = self.root_frame_from_channels(G)
+        rvec = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
+        return pos, rvec.reshape(pos.shape)
+
+    @property
+    def root_translation_axis(self) -> np.ndarray:
+        """``(6,)``: the world axis (0-2) along which each root channel (:attr:`root_channel_index` order)
+        moves the root, −1 for the rotation channels; the root's position is linear in those channels."""
+        return np.array([-1 if self._channels[ci].is_rotation else self._channels[ci].axis
+                         for ci in self.root_channel_index])
 
     # ------------------------------------------------------------------ variants and I/O
     def scaled(self, factor: float) -> "Skeleton":
