@@ -69,7 +69,7 @@ def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, se
     """Priors learned from ``n_poses`` poses evenly spaced over frames ``start..stop-1``."""
     layout = PoseLayout.from_motion(motion.frames(start, stop))
     frames = np.round(np.linspace(start, stop - 1, n_poses)).astype(int)
-    poses = layout.split(motion.channels[frames])[1]
+    root, poses = layout.split(motion.channels[frames])
     bundles = {}
     for kind in kinds:
         if kind == "none":
@@ -80,7 +80,7 @@ def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, se
         # The meta that sgprob.training.train_prior writes: the trackers' RootDrift comes from it.
         bundles[kind] = PriorBundle(prior, motion.skeleton, layout, poses,
                                     {"fit_s": time.perf_counter() - started, "frames": frames,
-                                     "fps": float(motion.fps), "training_root": layout.split(motion.channels[frames])[0]})
+                                     "fps": float(motion.fps), "training_root": root})
     return bundles
 
 

@@ -646,6 +646,9 @@ class RootDrift:
             raise InputError(f"velocity must be 3 finite numbers (m/s), got {velocity!r}")
         self.skeleton = skeleton
         self.velocity = velocity
+        axis = skeleton.root_translation_axis
+        self._moves = axis >= 0                      # the root channels that translate, and their world axes
+        self._axes = axis[self._moves]
 
     @classmethod
     def from_exemplar(cls, skeleton, root_channels, times) -> RootDrift:
@@ -669,10 +672,8 @@ class RootDrift:
         G = np.asarray(G, dtype=float)
         _, rotation = self.skeleton.root_frame_from_channels(G)
         step = float(dt) * rotation @ self.velocity                    # (…, 3) world metres
-        axis = self.skeleton.root_translation_axis
         out = np.zeros(G.shape)
-        moves = axis >= 0
-        out[..., moves] = step[..., axis[moves]]
+        out[..., self._moves] = step[..., self._axes]
         return out
 
 
