@@ -1,4 +1,4 @@
-"""Benchmark forward kinematics and its Jacobian on a 1000-frame, 31-bone CMU motion.
+"""Benchmark forward kinematics and its Jacobian on a 1000-frame, 31-bone CMU motion, and the keypoint projection.
 
 Usage: ``SGPROB_DATA_DIR=/path/to/cmu python benchmarks/bench_fk.py [--repeats N]``
 
@@ -14,8 +14,10 @@ import platform
 import time
 import timeit
 
+import cv2
 import numpy as np
 
+from sgprob.camera import Camera
 from sgprob.data import find_trial
 from sgprob.densities import (
     ReprojectionLikelihood,
@@ -62,6 +64,25 @@ def main() -> None:
     med, _ = bench(lambda: sk.forward(channels), args.repeats, 1)
     print(f"forward target <= 20 ms: {'met' if med <= 0.020 else 'NOT met'} ({med * 1e3:.2f} ms)")
     keypoint_batches(sk, channels, args.repeats)
+    projection_batches(sk, channels, args.repeats)
+
+
+def projection_batches(sk, channels, repeats: int) -> None:
+    """``Camera.project`` of the walk's 9 keypoints per batch size, against ``cv2.projectPoints`` (which it
+    calls only for cameras with lens distortion)."""
+    keypoints = [sk.index(name) for name in PAPER_KEYPOINTS["walk"]]
+    points = sk.forward(channels)[:, keypoints]
+    camera = Camera.preset("side", points, sk)
+    print(f"projection of {len(keypoints)} keypoints, no distortion: median ms per call")
+    for batch in (1, 16, 1024):
+        pts = points[:batch]
+        flat = np.ascontiguousarray(pts.reshape(-1, 3))
+        number = max(1, 2000 // batch)
+        t_numpy, _ = bench(lambda pts=pts: camera.project(pts), repeats, number)
+        t_cv2, _ = bench(lambda flat=flat: cv2.projectPoints(flat, camera.rvec, camera.tvec, camera.K, camera.dist),
+                         repeats, number)
+        print(f"  B = {batch:5d}: Camera.project {t_numpy * 1e3:7.3f}  cv2.projectPoints {t_cv2 * 1e3:7.3f}  "
+              f"cv2 / numpy {t_cv2 / t_numpy:5.2f}")
 
 
 def keypoint_batches(sk, channels, repeats: int) -> None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from os import PathLike
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -109,6 +109,10 @@ class Camera:
         object.__setattr__(self, "_dist8", tuple(float(v) for v in coefficients))
         object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])))
 
+    # Points from which project() evaluates the undistorted pinhole model in numpy rather than with cv2
+    # (measured: equal cost at ~72 points, numpy 2x cheaper at 144).
+    _NUMPY_MIN_POINTS: ClassVar[int] = 72
+
     @property
     def R(self) -> np.ndarray:
         """(3, 3) world-to-camera rotation matrix."""
@@ -139,7 +143,8 @@ class Camera:
         return pts
 
     def project(self, points) -> np.ndarray:
-        """Project world points (metres) to pixels with ``cv2.projectPoints``.
+        """Project world points (metres) to pixels as ``cv2.projectPoints`` does (it is called when the camera
+        has lens distortion; without, the same pinhole model is evaluated in numpy).
 
         Args:
             points: (..., 3) world coordinates.
@@ -147,11 +152,27 @@ class Camera:
             (..., 2) pixel coordinates ``(u, v)``.
         """
         pts = self._points(points)
+        if not any(self._dist8) and pts.size >= 3 * self._NUMPY_MIN_POINTS:
+            # The pinhole model in numpy: what cv2.projectPoints computes without distortion, 2-6x faster for
+            # the samplers' batches (benchmarks/bench_fk.py); cv2 is faster for a few points.
+            x, y, _, _ = self._normalised(pts)
+            fx, fy, cx, cy = self._intrinsics
+            return np.stack([fx * x + cx, fy * y + cy], axis=-1)
         flat = np.ascontiguousarray(pts.reshape(-1, 3))
         if flat.shape[0] == 0:
             return np.zeros(pts.shape[:-1] + (2,))
         uv, _ = cv2.projectPoints(flat, self.rvec, self.tvec, self.K, self.dist)
         return uv.reshape(pts.shape[:-1] + (2,))
+
+    def _normalised(self, pts: np.ndarray):
+        """Normalised image coordinates ``x = X_c/Z_c``, ``y = Y_c/Z_c`` of world points ``(..., 3)``, ``1/Z_c``
+        and where ``Z_c != 0`` (OpenCV divides by 1 instead of 0; the same convention keeps every path in
+        agreement)."""
+        Xc = pts @ self._R.T + self.tvec
+        z = Xc[..., 2]
+        nonzero = z != 0
+        inv_z = 1.0 / np.where(nonzero, z, 1.0)
+        return Xc[..., 0] * inv_z, Xc[..., 1] * inv_z, inv_z, nonzero
 
     def project_jacobian(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Project world points and differentiate the pixels with respect to the points, analytically.
@@ -163,13 +184,7 @@ class Camera:
             ``J[..., i, k] = d uv_i / d X_k`` in pixels per metre.
         """
         pts = self._points(points)
-        Xc = pts @ self._R.T + self.tvec
-        z = Xc[..., 2]
-        # OpenCV divides by 1 instead of 0, so the same convention keeps project() and this in agreement.
-        nonzero = z != 0
-        inv_z = 1.0 / np.where(nonzero, z, 1.0)
-        x = Xc[..., 0] * inv_z
-        y = Xc[..., 1] * inv_z
+        x, y, inv_z, nonzero = self._normalised(pts)
         fx, fy, cx, cy = self._intrinsics
         # d(x, y) / d Xc; with the z == 0 convention the derivative is that of (Xc0, Xc1) / 1.
         B = np.zeros(pts.shape[:-1] + (2, 3))
