@@ -94,6 +94,8 @@ def summarise(result, truth) -> dict:
         "map_s_per_frame": float(np.mean(ex["map_runtime_s"])),
         "sampling_s_per_frame": {"mean": float(sampling.mean()), "median": float(np.median(sampling)),
                                  "max": float(sampling.max())},
+        # The target, frame by frame: >= 200 effective samples in <= 2 s.
+        "frames_meeting_target": int(np.sum((sampling <= 2.0) & (ex["ess"] >= 200))),
         "steps": {"median": float(np.median(ex["n_steps"])), "max": int(ex["n_steps"].max())},
         "converged_fraction": float(np.mean(ex["converged"])),
         "autocorr_time_max": {"median": float(np.median(ex["autocorr_time"])), "max": float(ex["autocorr_time"].max())},

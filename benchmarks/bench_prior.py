@@ -173,6 +173,12 @@ def main(argv=None):
         abl.append(row)
     table("Ablation: held-out RMS deg (golf: held-out / interpolation), fit time, ℓ / latent step",
           ["variant", "golf q=2", "golf q=3", "walk q=2", "walk q=3"], abl)
+    # The tracking benchmark learns its walk prior from 35 poses of the cycle, with every pose active (sgprob train).
+    w35 = w_train[np.round(np.linspace(0, len(w_train) - 1, 35)).astype(int)]
+    sizes = [[str(m)] + [f"{rms_deg(reconstruct(fit(SGPLVM, w35, q, active_set=m)[0], w_test), w_test):.2f}"
+                         for q in (2, 3)] for m in (12, 18, 24, 35)]
+    table("Walk from 35 poses evenly spaced over the cycle: held-out RMS deg by active set M",
+          ["M", "walk q=2", "walk q=3"], sizes)
 
 
 if __name__ == "__main__":

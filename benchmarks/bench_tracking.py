@@ -47,10 +47,10 @@ from sgprob.mocap import (
     read_bvh,
     read_gpmat_mat,
 )
-from sgprob.models import PPCA, SGPLVM, PriorBundle
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
 from sgprob.tracking import backend_config
+from sgprob.training import train_prior
 
 # "sgplvm" is the SGPLVM at q = 2 (the paper's), kept under its old name; "sgplvm3" is q = 3, to compare
 # with "pca3" at the same latent dimension.
@@ -59,28 +59,25 @@ LATENT_DIM = {"sgplvm": 2, "sgplvm3": 3, "pca2": 2, "pca3": 3}
 # One walk cycle of 35_01: AMC frames 0-139 at 120 fps; by default 35 poses of it are the training set.
 WALK_CYCLE_FRAMES = 140
 WALK_POSES = 35
+WALK_TRIALS = ("35_02", "35_03")
 
 
 def data_dir() -> Path:
     return Path(os.environ.get("SGPROB_DATA_DIR", "/work/shared/data/cmu"))
 
 
-def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, seed: int = 0) -> dict:
-    """Priors learned from ``n_poses`` poses evenly spaced over frames ``start..stop-1``."""
-    layout = PoseLayout.from_motion(motion.frames(start, stop))
-    frames = np.round(np.linspace(start, stop - 1, n_poses)).astype(int)
-    root, poses = layout.split(motion.channels[frames])
+def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, seed: int = 0,
+                  active_set: int | None = None) -> dict:
+    """Priors learned from ``n_poses`` poses evenly spaced over frames ``start..stop-1``, as ``sgprob train``
+    learns them (:func:`sgprob.training.train_prior`; ``active_set`` None: every training pose active)."""
     bundles = {}
     for kind in kinds:
         if kind == "none":
             continue
         started = time.perf_counter()
-        model = SGPLVM() if kind.startswith("sgplvm") else PPCA()
-        prior = model.fit(poses, latent_dim=LATENT_DIM[kind], rng=seed)
-        # The meta that sgprob.training.train_prior writes: the trackers' RootDrift comes from it.
-        bundles[kind] = PriorBundle(prior, motion.skeleton, layout, poses,
-                                    {"fit_s": time.perf_counter() - started, "frames": frames,
-                                     "fps": float(motion.fps), "training_root": root})
+        bundles[kind] = train_prior(motion, start, stop, n_poses, kind="sgplvm" if kind.startswith("sgplvm") else "pca",
+                                    latent_dim=LATENT_DIM[kind], active_set=active_set, rng=seed)
+        bundles[kind].meta["fit_s"] = time.perf_counter() - started
     return bundles
 
 
@@ -88,9 +85,9 @@ def _with_channels(motion: Motion, channels, skeleton=None) -> Motion:
     return Motion(skeleton or motion.skeleton, np.asarray(channels), motion.fps, motion.source)
 
 
-def golf_scenarios(kinds):
+def golf_scenarios(kinds, active_set: int | None = None):
     motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
-    bundles = train_bundles(motion, 80, 400, 35, kinds)
+    bundles = train_bundles(motion, 80, 400, 35, kinds, active_set=active_set)
     layout = next(iter(bundles.values())).layout if bundles else PoseLayout.from_motion(motion.frames(80, 400))
     # "short swing": every non-root rotation pulled 30 % of the way back to the address pose.
     G, y = layout.split(motion.channels)
@@ -106,10 +103,10 @@ def golf_scenarios(kinds):
         yield name, bundles, test_motion, PAPER_KEYPOINTS["golf"], view, {"start": 82, "stop": None, "step": 4}
 
 
-def walk_scenarios(kinds, n_poses: int = WALK_POSES, trials=("35_02", "35_03")):
+def walk_scenarios(kinds, n_poses: int = WALK_POSES, trials=WALK_TRIALS, active_set: int | None = None):
     skeleton = read_asf(data_dir() / "35" / "35.asf")
     exemplar = read_amc(data_dir() / "35" / "35_01.amc", skeleton)
-    bundles = train_bundles(exemplar, 0, WALK_CYCLE_FRAMES, n_poses, kinds)
+    bundles = train_bundles(exemplar, 0, WALK_CYCLE_FRAMES, n_poses, kinds, active_set=active_set)
     for trial in trials:
         test = read_gpmat_mat(data_dir() / "35" / "cmu35WalkJog.mat", skeleton, trial=trial)
         for view_name, view in (("side", "side"), ("oblique", 45.0)):
@@ -182,6 +179,10 @@ def main(argv=None) -> int:
     parser.add_argument("--config", default="{}", help="JSON overrides of MapConfig fields")
     parser.add_argument("--walk-poses", type=int, default=WALK_POSES,
                         help=f"walk training poses, evenly spaced over the cycle ({WALK_CYCLE_FRAMES}: every frame)")
+    parser.add_argument("--walk-trials", default=",".join(WALK_TRIALS),
+                        help="walk trials of cmu35WalkJog.mat to track (e.g. 35_04,35_06 for trials not used to choose defaults)")
+    parser.add_argument("--active-set", type=int, default=None,
+                        help="active points of the SGPLVM priors (default: every training pose, as sgprob train)")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
     args = parser.parse_args(argv)
     kinds = [k for k in args.priors.split(",") if k]
@@ -199,13 +200,15 @@ def main(argv=None) -> int:
 
     rows = []
     if wanted == ["all"] or any(w.startswith("golf") for w in wanted):
-        rows += run(selected(golf_scenarios(train_kinds)), kinds, config, args.seed)
+        rows += run(selected(golf_scenarios(train_kinds, args.active_set)), kinds, config, args.seed)
     if wanted == ["all"] or any(w.startswith("walk") for w in wanted):
-        rows += run(selected(walk_scenarios(train_kinds, args.walk_poses)), kinds, config, args.seed)
+        trials = tuple(t for t in args.walk_trials.split(",") if t)
+        rows += run(selected(walk_scenarios(train_kinds, args.walk_poses, trials, args.active_set)), kinds, config,
+                    args.seed)
     print(markdown(rows))
     if args.out:
-        args.out.write_text(json.dumps({"config": json.loads(args.config), "walk_poses": args.walk_poses, "rows": rows},
-                                       indent=1))
+        args.out.write_text(json.dumps({"config": json.loads(args.config), "walk_poses": args.walk_poses,
+                                        "active_set": args.active_set, "rows": rows}, indent=1))
     return 0
 
 

@@ -42,11 +42,14 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", default="44:61", help="start:stop of the frames to examine")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--config", default="{}", help="JSON overrides of MapConfig fields")
+    parser.add_argument("--active-set", type=int, default=None,
+                        help="active points of the SGPLVM (default: every training pose, as sgprob train)")
     args = parser.parse_args(argv)
     start, stop = (int(v) for v in args.frames.split(":"))
     config = backend_config("map", args.config)
-    scenarios = (bench_tracking.golf_scenarios if args.scenario.startswith("golf") else bench_tracking.walk_scenarios)
-    found = [s for s in scenarios([args.prior]) if s[0] == args.scenario]
+    scenarios = (bench_tracking.golf_scenarios([args.prior], args.active_set) if args.scenario.startswith("golf")
+                 else bench_tracking.walk_scenarios([args.prior], active_set=args.active_set))
+    found = [s for s in scenarios if s[0] == args.scenario]
     if not found:
         parser.error(f"unknown scenario {args.scenario!r}")
     _, bundles, motion, keypoints, view, frames = found[0]

@@ -10,6 +10,23 @@ from sgprob.models import PPCA, SGPLVM, PriorBundle
 
 PRIOR_CLASSES = {"sgplvm": SGPLVM, "pca": PPCA}
 
+# Training poses beyond which a tracking prior's active set stops growing: the largest set measured
+# (docs/tracking.md, "Every training pose active"); a prediction costs O(M²).
+TRACKING_ACTIVE_MAX = 140
+
+
+def tracking_active_size(n_poses: int) -> int:
+    """Active points of a prior learned for tracking: every training pose (the SGPLVM fit leaves out
+    repeated poses), up to ``TRACKING_ACTIVE_MAX``.
+
+    Not ``SGPLVM.fit``'s own default, ``min(N, 18)``, which was chosen for held-out reconstruction through
+    ``argmin_x L(x, y)`` (docs/prior.md). In tracking the image pins the pose and the prior pulls it onto the
+    exemplar's poses; with all 35 poses of the default exemplar active the walk tracks fell from 84 to 55 mm
+    (mean of 12 runs) and six walk trials never used to choose it from 87 to 60 mm, golf was level
+    (docs/tracking.md).
+    """
+    return int(min(n_poses, TRACKING_ACTIVE_MAX))
+
 
 def training_frames(n_frames: int, start: int = 0, stop: int | None = None, n_poses: int | None = None) -> np.ndarray:
     """Indices of frames ``start..stop-1`` evenly subsampled to ``n_poses`` (all of them when None)."""
@@ -38,7 +55,8 @@ def train_prior(
 
     The pose vector y holds the non-root rotation channels that vary over the selected frames
     (:class:`~sgprob.mocap.PoseLayout`); the root channels of the same frames are kept in the bundle's
-    ``meta['training_root']`` (N, 6) for the trackers' dynamics.
+    ``meta['training_root']`` (N, 6) for the trackers' dynamics. ``active_set`` defaults to
+    :func:`tracking_active_size` (the bundle is for tracking).
     """
     if kind not in PRIOR_CLASSES:
         raise InputError(f"kind must be one of {sorted(PRIOR_CLASSES)}, got {kind!r}")
@@ -46,6 +64,8 @@ def train_prior(
     selected = Motion(motion.skeleton, motion.channels[frames], motion.fps, motion.source)
     layout = PoseLayout.from_motion(selected)
     root, poses = layout.split(selected.channels)
+    if active_set is None:
+        active_set = tracking_active_size(len(poses))
     prior = PRIOR_CLASSES[kind]().fit(poses, latent_dim=latent_dim, active_set=active_set, rng=rng, **fit_options)
     meta = {
         "source": str(motion.source),
