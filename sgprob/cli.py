@@ -247,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--poses", type=int, default=None, help="subsample evenly to N poses")
     train.add_argument("--kind", choices=["sgplvm", "pca"], default="sgplvm")
     train.add_argument("--latent-dim", type=int, default=2)
-    train.add_argument("--active-set", type=int, default=None, help="number of active points M")
+    train.add_argument("--active-set", type=int, default=None,
+                       help="number of active points M of an SGPLVM (default: every training pose, up to 140)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--out", type=Path, required=True)
 
