@@ -109,8 +109,8 @@ class Camera:
         object.__setattr__(self, "_dist8", tuple(float(v) for v in coefficients))
         object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])))
 
-    # Points from which project() evaluates the undistorted pinhole model in numpy rather than with cv2
-    # (measured: equal cost at ~72 points, numpy 2x cheaper at 144).
+    # Points from which project() evaluates the undistorted pinhole model in numpy rather than with cv2:
+    # the two cost the same near 72 points (benchmarks/bench_fk.py's projection rows).
     _NUMPY_MIN_POINTS: ClassVar[int] = 72
 
     @property
@@ -153,8 +153,8 @@ class Camera:
         """
         pts = self._points(points)
         if not any(self._dist8) and pts.size >= 3 * self._NUMPY_MIN_POINTS:
-            # The pinhole model in numpy: what cv2.projectPoints computes without distortion, 2-6x faster for
-            # the samplers' batches (benchmarks/bench_fk.py); cv2 is faster for a few points.
+            # The pinhole model in numpy: what cv2.projectPoints computes without distortion, 1.3-4.7x faster for
+            # batches of 16-1024 frames (benchmarks/bench_fk.py); cv2 is faster for a few points.
             x, y, _, _ = self._normalised(pts)
             fx, fy, cx, cy = self._intrinsics
             return np.stack([fx * x + cx, fy * y + cy], axis=-1)

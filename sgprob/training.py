@@ -21,9 +21,9 @@ def tracking_active_size(n_poses: int) -> int:
 
     Not ``SGPLVM.fit``'s own default, ``min(N, 18)``, which was chosen for held-out reconstruction through
     ``argmin_x L(x, y)`` (docs/prior.md). In tracking the image pins the pose and the prior pulls it onto the
-    exemplar's poses; with all 35 poses of the default exemplar active the walk tracks fell from 84 to 55 mm
-    (mean of 12 runs) and six walk trials never used to choose it from 87 to 60 mm, golf was level
-    (docs/tracking.md).
+    exemplar's poses; with all 35 poses of the default exemplar active the walk tracks fell from 84 to 54 mm
+    (mean of 12 runs), on six walk trials never used to choose it from 87 to 60 mm, and golf stayed about level
+    (127 → 131 mm on seeds 0-2, 159 → 141 on seeds 3-4; docs/tracking.md, "Every training pose active").
     """
     return int(min(n_poses, TRACKING_ACTIVE_MAX))
 
