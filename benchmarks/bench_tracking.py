@@ -74,10 +74,8 @@ def train_bundles(motion: Motion, start: int, stop: int, n_poses: int, kinds, se
     for kind in kinds:
         if kind == "none":
             continue
-        started = time.perf_counter()
         bundles[kind] = train_prior(motion, start, stop, n_poses, kind="sgplvm" if kind.startswith("sgplvm") else "pca",
                                     latent_dim=LATENT_DIM[kind], active_set=active_set, rng=seed)
-        bundles[kind].meta["fit_s"] = time.perf_counter() - started
     return bundles
 
 
