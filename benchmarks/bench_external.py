@@ -108,7 +108,8 @@ def score(truth_path: Path, result_path: Path) -> dict:
             "worst_frame_mm": round(float(err.mean(axis=1).max()), 1)}
 
 
-def run(folder: Path, log=print) -> list[dict]:
+def run(folder: Path, log=print, config: str | None = None) -> list[dict]:
+    """``config``: JSON overrides passed to every ``sgprob track`` (``--config``)."""
     d = data_dir()
     skeleton = read_asf(d / "35" / "35.asf")
     golf = read_bvh(d / "golf" / "cmuGolf.bvh")
@@ -129,7 +130,8 @@ def run(folder: Path, log=print) -> list[dict]:
         for prior in ("sgplvm", "pca", "none"):
             result = folder / f"{name}_{prior}.npz"
             args = ["track", "--model", str(models[(family, "sgplvm" if prior == "none" else prior)]),
-                    "--observations", str(paths["obs"]), "--out", str(result), "--quiet"]
+                    "--observations", str(paths["obs"]), "--out", str(result), "--quiet"] \
+                + (["--config", config] if config else [])
             started = time.perf_counter()
             code = sgprob(args + (["--no-prior"] if prior == "none" else []))
             row = {"file": name, "prior": prior, "exit": code, "wall_s": round(time.perf_counter() - started, 2)}
@@ -144,11 +146,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", type=Path, help="where the files go (default: a temporary folder)")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
+    parser.add_argument("--config", help="JSON overrides of the tracker's configuration, passed to sgprob track")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.workdir or Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        rows = run(folder)
+        rows = run(folder, config=args.config)
     print("| file | SGPLVM q=2 | PCA q=2 | no prior |\n|---|---|---|---|")
     for name in FILES:
         cells = [next(r for r in rows if r["file"] == name and r["prior"] == p) for p in ("sgplvm", "pca", "none")]

@@ -31,6 +31,7 @@ __all__ = [
     "GaussianPrediction",
     "LogDensity",
     "ParameterLayout",
+    "PhasedRootDrift",
     "PosePrior",
     "ReprojectionLikelihood",
     "RootDrift",
@@ -674,6 +675,69 @@ class RootDrift:
         step = float(dt) * rotation @ self.velocity                    # (…, 3) world metres
         out = np.zeros(G.shape)
         out[..., self._moves] = step[..., self._axes]
+        return out
+
+
+class PhasedRootDrift(RootDrift):
+    """The exemplar's root velocity *at the phase of the motion* the tracked pose is in (opt-in,
+    ``MapConfig(exemplar_drift="phase")``).
+
+    A golfer's hips turn at up to 5 rad/s in the downswing and back the other way in the backswing: the mean
+    velocity of the whole exemplar (:class:`RootDrift`) is ~0 there, so a damped prediction lags the turn
+    (docs/tracking.md, "Why the downswing fails"). This drift is a kernel regression over the training frames
+    of the exemplar's root translation velocity (in the root's frame) and root rotation-channel rates, weighed
+    by how close the tracked pose and pose velocity are to each training pose's: the pose alone does not tell
+    the backswing from the downswing, which pass through similar poses in opposite directions.
+
+    ``velocity (3,)``: the mean velocity, used without a pose (the particle filter); ``poses (N, D)``,
+    ``pose_rates (N, D)`` (rad/s), ``velocities (N, 3)`` (m/s, root frame), ``rotation_rates (N, 6)`` (rad/s
+    of the root rotation channels, 0 on the translation channels): the training frames'. The kernel's widths
+    are the median distances between consecutive training poses and between consecutive pose rates.
+    """
+
+    def __init__(self, skeleton, velocity, poses, pose_rates, velocities, rotation_rates):
+        super().__init__(skeleton, velocity)
+        self.poses, self.pose_rates = np.asarray(poses, dtype=float), np.asarray(pose_rates, dtype=float)
+        self.velocities, self.rotation_rates = np.asarray(velocities, dtype=float), np.asarray(rotation_rates, dtype=float)
+        N = len(self.poses)
+        if N < 3 or self.pose_rates.shape != self.poses.shape or self.velocities.shape != (N, 3) \
+                or self.rotation_rates.shape != (N, 6):
+            raise InputError(f"need >= 3 training frames with poses, pose rates (N, D), velocities (N, 3) and "
+                             f"rotation rates (N, 6); got {self.poses.shape}, {self.pose_rates.shape}, "
+                             f"{self.velocities.shape}, {self.rotation_rates.shape}")
+        width = lambda a: max(float(np.median(np.linalg.norm(np.diff(a, axis=0), axis=1))), 1e-9)
+        self.pose_width, self.rate_width = width(self.poses), width(self.pose_rates)
+
+    @classmethod
+    def from_exemplar(cls, skeleton, root_channels, times, poses=None) -> PhasedRootDrift:
+        """From the exemplar's root channels ``(N, 6)``, poses ``(N, D)`` at ``times (N,)`` seconds (increasing):
+        rates by central differences (one-sided at the ends), rotation channels unwrapped first."""
+        mean = RootDrift.from_exemplar(skeleton, root_channels, times)
+        G, t = np.asarray(root_channels, dtype=float), np.asarray(times, dtype=float)
+        poses = np.asarray(poses, dtype=float)
+        if poses.ndim != 2 or len(poses) != len(G) or len(G) < 3:
+            raise InputError(f"expected >= 3 poses (N, D) for the root channels {G.shape}, got {poses.shape}")
+        position, rotation = skeleton.root_frame_from_channels(G)
+        velocities = np.einsum("nji,nj->ni", rotation, np.gradient(position, t, axis=0))
+        turns = ~mean._moves
+        rotation_rates = np.zeros(G.shape)
+        rotation_rates[:, turns] = np.gradient(np.unwrap(G[:, turns], axis=0), t, axis=0)
+        return cls(skeleton, mean.velocity, poses, np.gradient(poses, t, axis=0), velocities, rotation_rates)
+
+    def per_frame(self, G, dt: float, pose=None, pose_rate=None) -> np.ndarray:
+        """``(6,)``: the change of the root channels ``G (6,)`` over ``dt`` seconds at the exemplar's velocity
+        and rotation rates at the phase of ``pose (D,)`` and ``pose_rate (D,)`` (rad/s; None: the pose alone);
+        without a pose, :class:`RootDrift`'s mean velocity."""
+        if pose is None:
+            return super().per_frame(G, dt)
+        d2 = np.sum((self.poses - np.asarray(pose, dtype=float)) ** 2, axis=1) / self.pose_width ** 2
+        if pose_rate is not None:
+            d2 = d2 + np.sum((self.pose_rates - np.asarray(pose_rate, dtype=float)) ** 2, axis=1) / self.rate_width ** 2
+        w = np.exp(-0.5 * (d2 - d2.min()))
+        w /= w.sum()
+        _, rotation = self.skeleton.root_frame_from_channels(np.asarray(G, dtype=float))
+        out = float(dt) * (w @ self.rotation_rates)
+        out[self._moves] += (float(dt) * rotation @ (w @ self.velocities))[self._axes]
         return out
 
 

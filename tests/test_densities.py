@@ -9,6 +9,7 @@ import pytest
 from sgprob.camera import Camera
 from sgprob.densities import (
     FramePosterior,
+    PhasedRootDrift,
     PosePrior,
     ReprojectionLikelihood,
     RootDrift,
@@ -280,6 +281,42 @@ def test_root_drift_from_a_walking_exemplar(walk_prior):
         RootDrift.from_exemplar(skeleton, G, times[::-1])
     with pytest.raises(InputError):
         RootDrift.from_exemplar(skeleton, G[:1], times[:1])
+
+
+def test_phased_root_drift_follows_the_phase_of_the_motion(walk_prior):
+    """An exemplar whose pose goes out and back through the same values (a parabola in time) while its root
+    turns at +1 rad/s and walks at 1 m/s on the way out, −1 rad/s and 2 m/s on the way back: at a pose and
+    pose rate of the way out the drift turns and moves the root as the way out does, at the same pose with
+    the opposite rate as the way back does; the pose alone averages both ways; no pose gives the mean drift."""
+    from scipy.spatial.transform import Rotation
+
+    skeleton = walk_prior[3][0]
+    n, dt = 40, 1 / 30.0
+    times = np.arange(n) * dt
+    mid = times[n // 2]
+    out = times < mid
+    yaw = np.where(out, times - mid, mid - times)                        # +1 rad/s, then −1 rad/s
+    speed = np.where(out, 1.0, 2.0)
+    positions = np.zeros((n, 3))
+    positions[1:, 2] = np.cumsum(speed[:-1] * dt)                        # along world z
+    rvec = Rotation.from_euler("y", yaw[:, None]).as_rotvec()
+    G = skeleton.root_channels_from_pose(positions, rvec)
+    poses = np.stack([(times - mid) ** 2, np.zeros(n)], axis=1)
+    rates = np.gradient(poses, times, axis=0)
+    drift = PhasedRootDrift.from_exemplar(skeleton, G, times, poses)
+    turns = skeleton.root_translation_axis < 0
+    for i, twin in ((6, n - 6), (n - 6, 6)):                             # the same pose, opposite rates
+        np.testing.assert_allclose(poses[i], poses[twin])
+        step = drift.per_frame(G[i], dt, poses[i], rates[i])
+        np.testing.assert_allclose(step[turns], dt * (G[i + 1] - G[i - 1])[turns] / (2 * dt), atol=1e-9)
+        moved = skeleton.root_frame_from_channels(G[i] + np.where(turns, 0.0, step))[0] - positions[i]
+        # The kernel averages neighbours' root-frame velocities, each turned 1/30 rad from the next: ~3e-5 m off.
+        np.testing.assert_allclose(moved, [0.0, 0.0, speed[i] * dt], atol=1e-4)
+    # Without the rate the two ways weigh alike: the turn cancels out.
+    assert np.abs(drift.per_frame(G[6], dt, poses[6])[turns]).max() < 0.1 * dt
+    np.testing.assert_allclose(drift.per_frame(G[6], dt), RootDrift.from_exemplar(skeleton, G, times).per_frame(G[6], dt))
+    with pytest.raises(InputError, match="poses"):
+        PhasedRootDrift.from_exemplar(skeleton, G, times, poses[:-1])
 
 
 def test_dynamics_sigmas_from_second_differences():

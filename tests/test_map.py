@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from sgprob.densities import PhasedRootDrift
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.mocap import PoseLayout, read_amc, read_asf
@@ -138,6 +139,19 @@ def test_the_exemplar_drift_comes_from_the_bundle_meta(walk, walk_obs, cmu_dir):
     prediction, _, _, offset = map_backend.gaussian_dynamics(model, gaussian, state.history[-1])
     np.testing.assert_allclose(offset[:6], (1 - model.damping_G) * drift.per_frame(G1, 1 / obs.fps), atol=1e-12)
     np.testing.assert_allclose(prediction.mean_theta[:n], with_drift.mean_theta[:n], atol=1e-9)
+    # exemplar_drift="phase": the same two predictions, now with the drift at the phase of the last two poses.
+    phased = replace(model, drift=map_backend.exemplar_drift(trained, phased=True))
+    y = model.params.slices["y"]
+    step = phased.drift.per_frame(G1, 1 / obs.fps, state.history[-1][y],
+                                  (state.history[-1][y] - state.history[-2][y]) * obs.fps)
+    dynamics = map_backend.frame_posterior(phased, obs.uv[2], obs.confidence[2], state.history).components[-1]
+    np.testing.assert_allclose(dynamics.mean[:6] - without.mean[:6], (1 - model.damping_G) * step, atol=1e-12)
+    offset = map_backend.gaussian_dynamics(phased, gaussian, state.history[-1])[3]
+    np.testing.assert_allclose(offset[:6], (1 - model.damping_G) * step, atol=1e-12)
+    assert isinstance(map_backend.init(trained, obs, config=replace(FAST, exemplar_drift="phase")).model.drift,
+                      PhasedRootDrift)
+    with pytest.raises(InputError, match="exemplar_drift"):
+        replace(FAST, exemplar_drift="fast")
 
 
 def test_without_init_the_root_is_placed_from_the_image(walk, walk_obs):

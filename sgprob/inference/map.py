@@ -51,6 +51,7 @@ from sgprob.blas import single_blas_thread
 from sgprob.densities import (
     FramePosterior,
     GaussianPrediction,
+    PhasedRootDrift,
     PosePrior,
     ReprojectionLikelihood,
     RootDrift,
@@ -81,7 +82,10 @@ class MapConfig:
         frame (:class:`~sgprob.densities.RootDrift`, from the bundle's ``meta['training_root']``,
         ``meta['frames']`` and ``meta['fps']``, which ``sgprob train`` writes) instead of toward zero;
         a bundle without them, or ``False``, damps toward zero (docs/tracking.md, "The exemplar's root
-        velocity").
+        velocity"). ``"phase"`` (opt-in): toward the exemplar's root velocity *and rotation rates* at the
+        phase of the motion that the previous frame's pose and pose velocity match
+        (:class:`~sgprob.densities.PhasedRootDrift`; docs/tracking.md, "The exemplar's root velocity by
+        phase"). The particle filter keeps the mean velocity.
     n_neighbours: training latents nearest to x_{t−1} added as starts (35: every one of a default
         35-pose model; with 3, golf-az45 was 150-167 mm instead of 61-71, docs/tracking.md, "Every training
         latent a start"). n_starts: starts optimised by the wide search (the best-ranked ones, the local
@@ -111,7 +115,7 @@ class MapConfig:
     first_frame_sigma_scale: float = 3.0
     damping_G: float | tuple[float, float] = 0.5
     damping_y: float = 1.0
-    exemplar_drift: bool = True
+    exemplar_drift: bool | str = True
     n_neighbours: int = 35
     n_starts: int = 4
     variance_weight: float = 0.5
@@ -128,6 +132,8 @@ class MapConfig:
     def __post_init__(self):
         if self.history not in ("map", "laplace"):
             raise InputError(f"history must be 'map' or 'laplace', got {self.history!r}")
+        if self.exemplar_drift not in (True, False, "phase"):
+            raise InputError(f"exemplar_drift must be true, false or 'phase', got {self.exemplar_drift!r}")
 
 
 @dataclass
@@ -225,26 +231,36 @@ def init(bundle, observations, use_prior: bool = True, config: MapConfig | None 
     likelihood = ReprojectionLikelihood(skeleton, layout, observations.camera, kidx, np.full((len(kidx), 2), np.nan),
                                         np.zeros(len(kidx)), sigma=config.sigma_px, robust=config.robust,
                                         params=params)
-    drift = exemplar_drift(bundle) if config.exemplar_drift else None
+    drift = exemplar_drift(bundle, phased=config.exemplar_drift == "phase") if config.exemplar_drift else None
     model = MapModel(skeleton, layout, observations.camera, kidx, prior if use_prior else None, params,
                      sigma_G, sigma_y, damping_G, train_y, train_x, root_init, config, likelihood, drift,
                      1.0 / float(observations.fps))
     return MapState(model)
 
 
-def exemplar_drift(bundle) -> RootDrift | None:
-    """The :class:`RootDrift` of the bundle's exemplar (``meta['training_root']`` at ``meta['frames'] /
-    meta['fps']`` seconds), or None when its meta lacks them (e.g. a bundle built by hand)."""
+def exemplar_drift(bundle, phased: bool = False) -> RootDrift | None:
+    """The :class:`RootDrift` (``phased``: :class:`PhasedRootDrift`, with the training poses) of the bundle's
+    exemplar (``meta['training_root']`` at ``meta['frames'] / meta['fps']`` seconds), or None when its meta
+    lacks them (e.g. a bundle built by hand)."""
     meta = getattr(bundle, "meta", None) or {}
     if not all(k in meta for k in ("training_root", "frames", "fps")):
         return None
-    return RootDrift.from_exemplar(bundle.skeleton, meta["training_root"],
-                                   np.asarray(meta["frames"], dtype=float) / float(meta["fps"]))
+    times = np.asarray(meta["frames"], dtype=float) / float(meta["fps"])
+    if phased:
+        return PhasedRootDrift.from_exemplar(bundle.skeleton, meta["training_root"], times, bundle.training_poses)
+    return RootDrift.from_exemplar(bundle.skeleton, meta["training_root"], times)
 
 
-def _drift_step(model: MapModel, G) -> np.ndarray | None:
-    """The drift of the root channels over one frame from ``G (6,)``, or None without a drift."""
-    return None if model.drift is None else model.drift.per_frame(G, model.frame_time)
+def _drift_step(model: MapModel, previous: np.ndarray, before: np.ndarray) -> np.ndarray | None:
+    """The drift of the root channels over the next frame, given ``[G, y]`` of the last two frames
+    (``previous``, ``before``), or None without a drift."""
+    if model.drift is None:
+        return None
+    root, pose = model.params.slices["G"], model.params.slices["y"]
+    if not isinstance(model.drift, PhasedRootDrift):
+        return model.drift.per_frame(previous[root], model.frame_time)
+    return model.drift.per_frame(previous[root], model.frame_time, previous[pose],
+                                 (previous[pose] - before[pose]) / model.frame_time)
 
 
 def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, confidence) -> np.ndarray:
@@ -303,7 +319,7 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
         prev2 = history[-2] if len(history) >= 2 else history[-1]
         sigma_G, sigma_y = _dynamics_sigmas(model, len(history))
         # A velocity (two previous frames) decays toward the drift; frame 1 predicts no motion.
-        drift = _drift_step(model, history[-1][model.params.slices["G"]]) if len(history) >= 2 else None
+        drift = _drift_step(model, history[-1], history[-2]) if len(history) >= 2 else None
         components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, model.damping_G,
                                               cfg.damping_y, drift))
     components.extend(extra_components)
@@ -321,7 +337,7 @@ def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tu
     """The dynamics term of the next frame with the Gaussian ``history`` integrated out (eq. 11 with
     the model's σ and damping; after one frame the looser zero-velocity dynamics of frame 1) ->
     ``(GaussianPrediction, A, Q, b)``; ``A``, ``Q`` and the offset ``b`` are what :meth:`GaussianHistory.update`
-    needs. ``b`` is the damped velocity's drift, taken at the history's mean root.
+    needs. ``b`` is the damped velocity's drift, taken at the history's means of the last two frames.
     ``template``: a θ whose latent fills the prediction's ``mean_theta``."""
     cfg = model.config
     n = model.params.slices["y"].stop
@@ -329,7 +345,7 @@ def gaussian_dynamics(model: MapModel, history: GaussianHistory, template) -> tu
     noise = np.diag(np.r_[_dynamics_sigmas(model, history.frames)] ** 2)
     A = history.transition(kappa)
     offset = np.zeros(n)
-    drift = _drift_step(model, history.mean[:6]) if history.frames >= 2 else None
+    drift = _drift_step(model, *(history.marginal(k)[0] for k in (0, 1))) if history.frames >= 2 else None
     if drift is not None:
         offset[:6] = (1.0 - kappa[:6]) * drift
     mean, cov = history.predict(A, noise, offset)
