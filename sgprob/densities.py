@@ -709,7 +709,7 @@ class PhasedRootDrift(RootDrift):
         self.pose_width, self.rate_width = width(self.poses), width(self.pose_rates)
 
     @classmethod
-    def from_exemplar(cls, skeleton, root_channels, times, poses=None) -> PhasedRootDrift:
+    def from_exemplar(cls, skeleton, root_channels, times, poses) -> PhasedRootDrift:
         """From the exemplar's root channels ``(N, 6)``, poses ``(N, D)`` at ``times (N,)`` seconds (increasing):
         rates by central differences (one-sided at the ends), rotation channels unwrapped first."""
         mean = RootDrift.from_exemplar(skeleton, root_channels, times)
