@@ -16,14 +16,14 @@ from threadpoolctl import ThreadpoolController
 
 __all__ = ["single_blas_thread"]
 
-# Nesting depth per thread: an inner block (infer_latent inside the tracker's loop, once per frame)
-# is already limited, and setting and restoring the limit again costs ~0.1 ms.
+# Nesting depth per thread: an inner block (e.g. infer_latent inside a tracker's loop) is already
+# limited, and setting and restoring the limit again costs ~0.1 ms.
 _nesting = threading.local()
 
 
 @lru_cache(maxsize=1)
 def _controller() -> ThreadpoolController:
-    # Listing the loaded libraries costs ~1-4 ms, and infer_latent limits the threads once per frame.
+    # Listing the loaded libraries costs ~1-4 ms, and an inner loop may limit the threads once per frame.
     return ThreadpoolController()
 
 

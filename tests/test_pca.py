@@ -62,6 +62,10 @@ def test_infer_latent_is_argmin(model):
     assert np.abs(g).max() < 1e-8
     assert model.infer_latent(y[0]).shape == (2,)
     np.testing.assert_allclose(model.X, model.infer_latent(model.Y))
+    # Its cheap latent for a tracker's start is that exact argmin.
+    np.testing.assert_allclose(model.latent_start(y[0]), x[0], rtol=0, atol=1e-12)
+    with pytest.raises(InputError, match="shape"):
+        model.latent_start(y)
 
 
 def test_reconstruction_beats_mean(model):

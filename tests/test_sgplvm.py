@@ -173,6 +173,19 @@ def test_training_pose_reconstruction(model):
     assert model.infer_latent(model.Y[0]).shape == (2,)
 
 
+def test_latent_start_is_the_nearest_training_latent(model):
+    """The SGPLVM's cheap latent is the nearest training pose's (W-weighted; the start of infer_latent with
+    n_starts=1): a training pose's own, and for a pose between two training poses the closer one's."""
+    for i in (0, 7):
+        np.testing.assert_array_equal(model.latent_start(model.Y[i]), model.X[i])
+    between = 0.7 * model.Y[3] + 0.3 * model.Y[4]
+    np.testing.assert_array_equal(model.latent_start(between), model.X[3])
+    with pytest.raises(InputError, match="shape"):
+        model.latent_start(model.Y[:2])
+    with pytest.raises(InputError, match="NaN"):
+        model.latent_start(np.full(model.pose_dim, np.nan))
+
+
 def test_stable_cholesky_warns_on_singular_matrix():
     v = np.ones((4, 1))
     with pytest.warns(RuntimeWarning, match="jitter"):

@@ -502,9 +502,11 @@ def _latent_starts(model: MapModel, G_hat, y_hat, history) -> np.ndarray:
     sl_x = model.params.slices["x"]
     x1, x2 = history[-1][sl_x], history[-2][sl_x]
     prior = model.prior
-    # One start for x̂ (the nearest training pose's latent): the joint search refines it, and three starts
-    # cost 1.5x as much for the same tracks (docs/tracking.md, "Third speed pass").
-    starts = [_pack(model, G_hat, y_hat, prior.infer_latent(y_hat, n_starts=1)), _pack(model, G_hat, y_hat, x1)]
+    # One start for x̂, the prior's cheap latent for ŷ (the SGPLVM: its nearest training pose's): the joint
+    # search refines it. For the SGPLVM, refining it first (argmin_x L(x, ŷ), infer_latent) gave the same tracks
+    # at 1.2-1.4x the time per frame, and three such starts cost 1.5x as much again (docs/tracking.md, "Third
+    # speed pass", "Fifth speed pass").
+    starts = [_pack(model, G_hat, y_hat, prior.latent_start(y_hat)), _pack(model, G_hat, y_hat, x1)]
     d2 = np.sum((model.train_x - x1) ** 2, axis=1)
     lat = np.vstack([2 * x1 - x2, model.train_x[np.argsort(d2)[: model.config.n_neighbours]]])
     mean, _ = prior.predict(lat)

@@ -181,15 +181,29 @@ class LatentPrior:
         y2 = self._poses(y[None] if single else y, (1,) if single else y.shape[:1])
         B, q = y2.shape[0], self.latent_dim
         S = int(max(1, min(n_starts, self.X.shape[0])))
-        d2 = (((y2[:, None, :] - self.Y[None]) * self.W) ** 2).sum(-1)
-        nearest = np.argsort(d2, axis=1)[:, :S]
-        x0 = self.X[nearest].reshape(-1, q)
+        x0 = self.X[self._nearest_training_poses(y2, S)].reshape(-1, q)
         yy = np.repeat(y2, S, axis=0)
         x_opt = self._minimise_latents(x0, yy, maxiter)
         L = self._nll_grad(x_opt, yy)[0].reshape(B, S)
         best = np.argmin(L, axis=1)
         out = x_opt.reshape(B, S, q)[np.arange(B), best]
         return out[0] if single else out
+
+    def _nearest_training_poses(self, y2, n: int) -> np.ndarray:
+        """``(B, n)`` indices of the training poses nearest to each of ``y2 (B, D)`` in W-weighted pose space."""
+        d2 = (((y2[:, None, :] - self.Y[None]) * self.W) ** 2).sum(-1)
+        return np.argsort(d2, axis=1)[:, :n]
+
+    def latent_start(self, y) -> np.ndarray:
+        """A cheap latent ``(q,)`` for the pose ``y (D,)``, to start a joint search of x and y from: here the
+        latent of the training pose nearest to ``y`` in W-weighted pose space (the start of :meth:`infer_latent`
+        with ``n_starts=1``, without its optimisation); a model whose ``argmin_x L(x, y)`` has a closed form
+        returns that."""
+        self._check_fitted()
+        y = np.asarray(y, dtype=float)
+        if y.ndim != 1:
+            raise InputError(f"y must have shape (D,), got {y.shape}")
+        return self.X[self._nearest_training_poses(self._poses(y[None], (1,)), 1)[0, 0]].copy()
 
     def _minimise_latents(self, x0, y2, maxiter):
         """Minimise sum_b L(x_b, y_b) over x (B,q) from x0."""

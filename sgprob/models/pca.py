@@ -92,6 +92,13 @@ class PPCA(LatentPrior):
         x = self._posterior_mean(y2)
         return x.reshape(y.shape[:-1] + (self.latent_dim,))
 
+    def latent_start(self, y) -> np.ndarray:
+        """The exact ``argmin_x L(x, y)`` ``(q,)`` of a pose ``(D,)``: closed form, as cheap as any guess."""
+        y = np.asarray(y, dtype=float)
+        if y.ndim != 1:
+            raise InputError(f"y must have shape (D,), got {y.shape}")
+        return self.infer_latent(y)
+
     def _mean_var(self, x):
         mean = self.mean + (x @ self.W_pca.T) / self.W
         return mean, np.full(len(x), self.sigma2)
