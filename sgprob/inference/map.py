@@ -504,7 +504,7 @@ def _latent_starts(model: MapModel, G_hat, y_hat, history) -> np.ndarray:
     prior = model.prior
     # One start for x̂, the prior's cheap latent for ŷ (the SGPLVM: its nearest training pose's): the joint
     # search refines it. For the SGPLVM, refining it first (argmin_x L(x, ŷ), infer_latent) gave the same tracks
-    # at 1.2-1.4x the time per frame, and three such starts cost 1.5x as much again (docs/tracking.md, "Third
+    # at 1.15-1.44x the time per frame, and three such starts cost 1.5x as much again (docs/tracking.md, "Third
     # speed pass", "Fifth speed pass").
     starts = [_pack(model, G_hat, y_hat, prior.latent_start(y_hat)), _pack(model, G_hat, y_hat, x1)]
     d2 = np.sum((model.train_x - x1) ** 2, axis=1)
