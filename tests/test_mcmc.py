@@ -76,6 +76,27 @@ def test_integrated_time_equals_emcees_estimator():
     assert mcmc.integrated_time(y)[0] == pytest.approx(9.0, rel=0.1)
 
 
+def test_thinned_time_agrees_with_the_whole_chain():
+    """Per-dimension thinning by the power of two at most τ/5 (τ = 9 < 20: none; τ = 99: 16) keeps the estimate
+    within a few per cent of the unthinned one, far inside the estimator's own spread at this length."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(3)
+    a = np.array([0.8, 0.98])                                    # τ = (1 + a) / (1 − a) = 9 and 99
+    eps = rng.standard_normal((20_000, 16, 2)) * np.sqrt(1 - a ** 2)
+    y = np.stack([lfilter([1.0], [1.0, -a[i]], eps[..., i], axis=0) for i in range(2)], axis=-1)
+    full = mcmc.integrated_time(y)
+    # The fixture has the intended τ (a windowed estimate at 200 τ per walker runs ~5-10 % low for τ = 99).
+    np.testing.assert_allclose(full, (1 + a) / (1 - a), rtol=0.2)
+    thinned = mcmc.thinned_time(y, full)
+    assert thinned[0] == full[0]                                 # τ < 20: not thinned
+    assert thinned[1] != full[1] and abs(thinned[1] / full[1] - 1) < 0.05
+    np.testing.assert_array_equal(mcmc.thinned_time(y, None), full)
+    np.testing.assert_array_equal(mcmc.thinned_time(y, [np.nan, np.nan]), full)
+    # A short chain is not thinned below 4 k steps.
+    np.testing.assert_array_equal(mcmc.thinned_time(y[:60], full), mcmc.integrated_time(y[:60]))
+
+
 def test_runs_are_reproducible_and_leave_the_global_rng_alone():
     target = correlated_gaussian(3, seed=2)
     np.random.seed(7)

@@ -20,7 +20,7 @@ from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
 from sgprob.inference import pose_mcmc as pm
-from sgprob.logdensity import GaussianLogDensity, ParameterLayout, check_gradient
+from sgprob.logdensity import GaussianLogDensity, ParameterLayout, Reparametrized, check_gradient
 from sgprob.mocap import read_bvh
 from sgprob.observations import simulate
 from sgprob.resources_path import resource_path
@@ -100,6 +100,17 @@ def test_delta_density_jacobian_and_gradient(frame):
     want = -0.5 * (np.sum(phis[:, sl["y"]] ** 2, 1) + np.sum(phis[:, sl["x"]] ** 2, 1))
     got = prior_phi.logp_batch(phis)
     np.testing.assert_allclose(got - got[0], want - want[0], atol=1e-9)
+    # The closed-form batched value equals the generic change of variables (θ(φ) through every component),
+    # for the sampled posterior and with other variance and prior weights.
+    for v, w in ((1.0, 1.0), (0.5, 1.0), (0.3, 0.4), (1.0, 0.0)):
+        components = [PosePrior(model.prior, model.params, v) if isinstance(c, PosePrior) else c
+                      for c in posterior.components]
+        frame_v = FramePosterior(components, prior_weight=w)
+        closed = pm.delta_density(frame_v, model.prior, model.params)
+        generic = Reparametrized(frame_v, closed.forward, closed.inverse, closed.log_abs_det_jac)
+        assert type(closed) is not Reparametrized
+        np.testing.assert_allclose(closed.logp_batch(phis), generic.logp_batch(phis), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(closed.logp_batch(phis[:1])[0], closed.logp(phis[0]), rtol=1e-12, atol=1e-9)
 
 
 def test_sample_frame_recovers_a_gaussian():

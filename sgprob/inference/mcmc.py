@@ -13,12 +13,13 @@ Choices (see docs/inference.md for the measurements behind them):
   integrated autocorrelation time τ of every dimension *and* τ changed by less than ``tau_rtol`` (1 %) since
   the last check (every 100 steps), emcee's documented convergence rule. τ is emcee's
   ``get_autocorr_time(tol=0)`` estimator (the autocorrelation function averaged over walkers, Sokal's
-  automatic window c = 5), computed by :func:`integrated_time` with batched FFTs (the checks on a thinned
-  chain once τ is known to be long, :func:`_check_time`).
+  automatic window c = 5), computed by :func:`integrated_time` with batched FFTs (on a chain thinned per
+  dimension once its τ is known to be long, :func:`thinned_time`).
 - **Burn-in** is ``ceil(2 max τ)`` steps, **thinning** ``max(1, floor(min τ / 2))`` steps.
 - **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
-  after burn-in: the number of post-burn-in walker positions divided by the autocorrelation time. Thinning
-  does not change it.
+  after burn-in (thinned per dimension by the whole chain's τ, :func:`thinned_time`): the number of
+  post-burn-in walker positions divided by the autocorrelation time. The thinning of ``samples`` does not
+  change it.
 - **Moves**: :func:`default_moves` - emcee's ``DEMove`` (differential evolution), which gave the smallest τ of
   the moves tried on correlated 10-D and 30-D Gaussians (3x to 5x smaller than the default stretch move).
 - **Randomness**: emcee draws from its own ``numpy.random.RandomState``, never the global one; :func:`init`
@@ -55,6 +56,7 @@ __all__ = [
     "run",
     "sample",
     "step",
+    "thinned_time",
     "to_inference_data",
 ]
 
@@ -98,20 +100,32 @@ def integrated_time(chain, c: float = 5.0) -> np.ndarray:
     return taus[window, np.arange(n)]
 
 
-def _check_time(chain, previous) -> np.ndarray:
-    """τ for a convergence check, given the previous check's estimate (or None).
+def thinned_time(chain, previous) -> np.ndarray:
+    """:func:`integrated_time` of ``chain (steps, walkers, n)``, each dimension on the chain thinned by a step
+    set from ``previous (n,)``, an earlier estimate of its τ (None: no thinning).
 
-    Once τ is known to be >= 10 steps, the chain thinned by ``k = ⌊min τ / 5⌋`` has τ_k ≈ τ / k (the
-    autocorrelation is smooth over lags ≪ τ; for an AR(1) chain with τ = 10 the error of k·τ_k is 1 %)
-    at 1/k of the FFT cost, which otherwise dominates long runs. The reported τ and ESS of :func:`run`
-    are always from the whole chain after burn-in.
+    Once τ_i is known to be >= 20 steps, dimension i's chain thinned by ``k_i`` - the power of two at most
+    ``τ_i / 5`` - has τ_k ≈ τ_i / k_i (the autocorrelation is smooth over lags ≪ τ; for an AR(1) chain with
+    τ = 10 the error of k·τ_k is 1 %) at 1/k_i of the FFT cost, which otherwise dominates long runs: one
+    batched transform per value of k. (Thinning by 2 saves less than the extra transform costs: a 550-step,
+    68-dimensional chain took 18.3 ms with it against 16.9 unthinned.) Dimensions whose previous τ is not
+    finite, or for which the chain is shorter than 4 k_i steps, are not thinned.
     """
-    k = 1
-    if previous is not None and np.all(np.isfinite(previous)):
-        k = max(1, int(np.min(previous) // 5))
-    if k == 1 or chain.shape[0] < 4 * k:
-        return integrated_time(chain)
-    return k * integrated_time(chain[::k])
+    x = np.asarray(chain, dtype=float)
+    n = x.shape[-1]
+    k = np.ones(n, dtype=int)
+    if previous is not None:
+        prev = np.asarray(previous, dtype=float)
+        ok = np.isfinite(prev) & (prev >= 20)
+        k[ok] = 2 ** np.floor(np.log2(prev[ok] / 5)).astype(int)
+        k[k * 4 > x.shape[0]] = 1
+    if np.all(k == 1):
+        return integrated_time(x)
+    tau = np.empty(n)
+    for step in np.unique(k):
+        dims = np.flatnonzero(k == step)
+        tau[dims] = step * integrated_time(x[::step][:, :, dims])
+    return tau
 
 
 def _seed_random_state(rng: np.random.Generator):
@@ -398,7 +412,7 @@ def run(
             start = None
             if bar is not None:
                 bar.update(chunk)
-            tau = _check_time(sampler.get_chain(), old_tau)
+            tau = thinned_time(sampler.get_chain(), old_tau)
             finite = bool(np.all(np.isfinite(tau)))
             if finite and old_tau is not None:
                 converged = bool(np.all(tau_factor * tau < sampler.iteration)
@@ -423,7 +437,7 @@ def run(
             sampler.run_mcmc(None, chunk, skip_initial_state_check=True)
             if bar is not None:
                 bar.update(chunk)
-            burn, thin, tau_after, ess = _post_burn_in(sampler, integrated_time(sampler.get_chain()))
+            burn, thin, tau_after, ess = _post_burn_in(sampler, thinned_time(sampler.get_chain(), tau_after))
     finally:
         if bar is not None:
             bar.close()
@@ -461,7 +475,7 @@ def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:
         burn, thin = n_steps // 2, 1
     # An unconverged short run may have 2τ > n_steps; keep at least the second half.
     burn = min(burn, n_steps // 2)
-    tau = integrated_time(sampler.get_chain(discard=burn))
+    tau = thinned_time(sampler.get_chain(discard=burn), tau_full)
     return burn, thin, tau, sampler.nwalkers * (n_steps - burn) / tau
 
 

@@ -262,11 +262,44 @@ class TrainingLatentPrior:
         return self.centers[idx] / s + self.bandwidth / np.sqrt(s) * rng.standard_normal((int(n), self.centers.shape[1]))
 
 
+class _DeltaDensity(Reparametrized):
+    """:func:`delta_density`'s density; its batched value evaluates the pose prior in φ in closed form.
+
+    With ``y = f(x) + σ(x)/W ⊙ δ``, a :class:`PosePrior` of weight w (the frame posterior's ``prior_weight``)
+    and variance weight v is ``w (−|δ|²/2 − v (D/2) ln σ²(x) − |x|²/2)``; with ``log|det dθ/dφ|`` that is
+    ``−w (|δ|² + |x|²)/2 + (1 − w v)(D/2) ln σ²(x) − Σ ln W``: no second prediction of f and σ, and no
+    ``pose_nll``, per batch of walkers (the prior's share of the sampler's time). The other components are
+    evaluated at θ(φ) as usual; ``logp`` and ``logp_and_grad`` take the generic path (a test checks that both
+    give the same values).
+    """
+
+    def __init__(self, posterior: FramePosterior, pose_prior: PosePrior, forward, inverse, ladj, vjp, grad_ladj):
+        super().__init__(posterior, forward, inverse, ladj, vjp=vjp, grad_log_abs_det_jac=grad_ladj)
+        self._rest = [c for c in posterior.components if c is not pose_prior]
+        self._weight = posterior.prior_weight
+        self._pose_prior = pose_prior
+
+    def logp_batch(self, us) -> np.ndarray:
+        u = as_thetas(us, self.dim, "us")
+        prior, w = self._pose_prior.prior, self._weight
+        sl = self._pose_prior.params.slices
+        mean, var = prior.predict(u[:, sl["x"]])
+        theta = u.copy()
+        theta[:, sl["y"]] = mean + (np.sqrt(var)[:, None] / prior.W) * u[:, sl["y"]]
+        lp = sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest)
+        lp = lp - 0.5 * w * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
+            + (1.0 - w * self._pose_prior.variance_weight) * 0.5 * prior.pose_dim * np.log(var) \
+            - float(np.sum(np.log(prior.W)))
+        return lp
+
+
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
     """The posterior over ``φ = [G, δ, x]``, ``y = f(x) + σ(x)/W ⊙ δ``, with the change-of-variables term.
 
     ``log|det dθ/dφ| = Σ_i ln(σ(x)/W_i) = (D/2) ln σ²(x) − Σ_i ln W_i`` (dθ/dφ is block triangular with
     ``diag(σ(x)/W)`` on the δ block), so samples of φ mapped by ``to_theta`` are samples of the posterior.
+    A :class:`FramePosterior` with one :class:`PosePrior` of ``prior`` gets the closed-form batched value of
+    :class:`_DeltaDensity`.
     """
     coords = DeltaCoordinates(prior, params)
     sl_x = params.slices["x"]
@@ -292,6 +325,9 @@ def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
         g[sl_x] = 0.5 * D * np.asarray(dvar) / var
         return g
 
+    pose_priors = [c for c in getattr(posterior, "components", ()) if isinstance(c, PosePrior)]
+    if isinstance(posterior, FramePosterior) and len(pose_priors) == 1 and pose_priors[0].prior is prior:
+        return _DeltaDensity(posterior, pose_priors[0], forward, coords.to_phi, ladj, coords.vjp, grad_ladj)
     return Reparametrized(posterior, forward, coords.to_phi, ladj, vjp=coords.vjp,
                           grad_log_abs_det_jac=grad_ladj)
 
