@@ -20,7 +20,12 @@ from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
 from sgprob.inference import pose_mcmc as pm
-from sgprob.logdensity import GaussianLogDensity, ParameterLayout, Reparametrized, check_gradient
+from sgprob.logdensity import (
+    GaussianLogDensity,
+    ParameterLayout,
+    Reparametrized,
+    check_gradient,
+)
 from sgprob.mocap import read_bvh
 from sgprob.observations import simulate
 from sgprob.resources_path import resource_path
