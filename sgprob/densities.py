@@ -689,7 +689,7 @@ class PhasedRootDrift(RootDrift):
     by how close the tracked pose and pose velocity are to each training pose's: the pose alone does not tell
     the backswing from the downswing, which pass through similar poses in opposite directions.
 
-    ``velocity (3,)``: the mean velocity, used without a pose (the particle filter); ``poses (N, D)``,
+    ``velocity (3,)``: the mean velocity, used without a pose; ``poses (N, D)``,
     ``pose_rates (N, D)`` (rad/s), ``velocities (N, 3)`` (m/s, root frame), ``rotation_rates (N, 6)`` (rad/s
     of the root rotation channels, 0 on the translation channels): the training frames'. The kernel's widths
     are the median distances between consecutive training poses and between consecutive pose rates.
@@ -725,19 +725,22 @@ class PhasedRootDrift(RootDrift):
         return cls(skeleton, mean.velocity, poses, np.gradient(poses, t, axis=0), velocities, rotation_rates)
 
     def per_frame(self, G, dt: float, pose=None, pose_rate=None) -> np.ndarray:
-        """``(6,)``: the change of the root channels ``G (6,)`` over ``dt`` seconds at the exemplar's velocity
-        and rotation rates at the phase of ``pose (D,)`` and ``pose_rate (D,)`` (rad/s; None: the pose alone);
-        without a pose, :class:`RootDrift`'s mean velocity."""
+        """``(…, 6)``: the change of the root channels ``G (…, 6)`` over ``dt`` seconds at the exemplar's velocity
+        and rotation rates at the phase of ``pose (…, D)`` and ``pose_rate (…, D)`` (rad/s; None: the pose
+        alone); without a pose, :class:`RootDrift`'s mean velocity."""
         if pose is None:
             return super().per_frame(G, dt)
-        d2 = np.sum((self.poses - np.asarray(pose, dtype=float)) ** 2, axis=1) / self.pose_width ** 2
+        pose = np.asarray(pose, dtype=float)[..., None, :]
+        d2 = np.sum((self.poses - pose) ** 2, axis=-1) / self.pose_width ** 2                 # (…, N)
         if pose_rate is not None:
-            d2 = d2 + np.sum((self.pose_rates - np.asarray(pose_rate, dtype=float)) ** 2, axis=1) / self.rate_width ** 2
-        w = np.exp(-0.5 * (d2 - d2.min()))
-        w /= w.sum()
+            rate = np.asarray(pose_rate, dtype=float)[..., None, :]
+            d2 = d2 + np.sum((self.pose_rates - rate) ** 2, axis=-1) / self.rate_width ** 2
+        w = np.exp(-0.5 * (d2 - d2.min(axis=-1, keepdims=True)))
+        w /= w.sum(axis=-1, keepdims=True)
         _, rotation = self.skeleton.root_frame_from_channels(np.asarray(G, dtype=float))
         out = float(dt) * (w @ self.rotation_rates)
-        out[self._moves] += (float(dt) * rotation @ (w @ self.velocities))[self._axes]
+        step = float(dt) * (rotation @ (w @ self.velocities)[..., None])[..., 0]               # (…, 3) world metres
+        out[..., self._moves] += step[..., self._axes]
         return out
 
 

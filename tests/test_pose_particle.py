@@ -109,11 +109,14 @@ def test_mixture_proposal_weights_are_correct_importance_weights(golf):
     assert abs(mixed[:, 0].mean() - dyn[:, 0].mean()) > 0.2 * dyn[:, 0].std()
 
 
-def test_log_transition_is_the_dynamics_density(golf):
+@pytest.mark.parametrize("drift", [True, "phase"])
+def test_log_transition_is_the_dynamics_density(golf, drift):
     """The resample-move target's dynamics term, recomputed from the model's sigmas, damping and the
-    latent-jump mixture, for particles of two different ancestors (rows permuted by ``ancestors``)."""
+    latent-jump mixture, for particles of two different ancestors (rows permuted by ``ancestors``); with the
+    phase drift, each particle's drift from its own last two poses, one particle at a time."""
     bundle, obs, _ = golf
-    model = pp.init(bundle, obs, config=config(latent_jump=0.2)).model
+    model = pp.init(bundle, obs, config=pp.PFConfig(map_config=dataclasses.replace(FAST_MAP, exemplar_drift=drift),
+                                                    latent_jump=0.2)).model
     sl = model.params.slices
     rng = np.random.default_rng(7)
     n, dim = 6, model.params.size
@@ -126,7 +129,15 @@ def test_log_transition_is_the_dynamics_density(golf):
     mean = particles + model.damping * (particles - prev)
     # The root's velocity decays toward the exemplar's (the golf bundle carries its training root).
     assert model.drift is not None
-    mean[:, sl["G"]] += (1 - model.damping[sl["G"]]) * model.drift.per_frame(particles[:, sl["G"]], model.frame_time)
+    if drift == "phase":
+        y, dt = sl["y"], model.frame_time
+        pose, before = pp.to_theta(model, particles)[:, y], pp.to_theta(model, prev)[:, y]
+        step = np.array([model.drift.per_frame(particles[i, sl["G"]], dt, pose[i], (pose[i] - before[i]) / dt)
+                         for i in range(n)])
+        assert np.abs(step - model.drift.per_frame(particles[:, sl["G"]], dt)).max() > 1e-6   # not the mean drift
+    else:
+        step = model.drift.per_frame(particles[:, sl["G"]], model.frame_time)
+    mean[:, sl["G"]] += (1 - model.damping[sl["G"]]) * step
     mean = mean[ancestors]
     z = (new - mean) / model.sigma
     log_n = lambda cols: -0.5 * np.sum(z[:, cols] ** 2, 1) - np.sum(np.log(model.sigma[cols])) \

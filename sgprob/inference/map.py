@@ -85,7 +85,7 @@ class MapConfig:
         velocity"). ``"phase"`` (opt-in): toward the exemplar's root velocity *and rotation rates* at the
         phase of the motion that the previous frame's pose and pose velocity match
         (:class:`~sgprob.densities.PhasedRootDrift`; docs/tracking.md, "The exemplar's root velocity by
-        phase"). The particle filter keeps the mean velocity.
+        phase"). The particle filter uses it too (each particle's last two poses).
     n_neighbours: training latents nearest to x_{t−1} added as starts (35: every one of a default
         35-pose model; with 3, golf-az45 was 150-167 mm instead of 61-71, docs/tracking.md, "Every training
         latent a start"). n_starts: starts optimised by the wide search (the best-ranked ones, the local

@@ -56,6 +56,7 @@ from scipy.special import logsumexp
 
 from sgprob.blas import single_blas_thread
 from sgprob.densities import (
+    PhasedRootDrift,
     PosePrior,
     ReprojectionLikelihood,
     frame_layout,
@@ -263,6 +264,17 @@ def _joint_channel_map(model: PFModel) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------- the model's pieces
+def _drift_step(model: PFModel, particles: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """``(N, 6)``: each particle's root drift over the next frame (the MAP tracker's, ``map._drift_step``), from
+    its states ``φ`` at the last two frames (a :class:`PhasedRootDrift` reads their poses y)."""
+    G = particles[:, model.params.slices["G"]]
+    if not isinstance(model.drift, PhasedRootDrift):
+        return model.drift.per_frame(G, model.frame_time)
+    y = model.params.slices["y"]
+    pose, before = to_theta(model, particles)[:, y], to_theta(model, previous)[:, y]
+    return model.drift.per_frame(G, model.frame_time, pose, (pose - before) / model.frame_time)
+
+
 def to_theta(model: PFModel, phi: np.ndarray) -> np.ndarray:
     """``θ = [G, y, x]`` ``(N, dim)`` of particles ``φ = [G, δ, x]`` ``(N, dim)``: ``y = f(x) + σ(x)/W ⊙ δ``."""
     if model.prior is None:
@@ -401,8 +413,7 @@ def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: 
         prev2 = particles if first else previous
         mean = particles + model.damping * (particles - prev2)
         if model.drift is not None and not first:
-            G = particles[:, sl["G"]]
-            mean[:, sl["G"]] += (1.0 - model.damping[sl["G"]]) * model.drift.per_frame(G, model.frame_time)
+            mean[:, sl["G"]] += (1.0 - model.damping[sl["G"]]) * _drift_step(model, particles, prev2)
         memo["mean"] = mean
         n = particles.shape[0]
         new = mean + sigma * rng.standard_normal(particles.shape)
