@@ -30,6 +30,15 @@ class DeltaCoordinates:
         sd = np.sqrt(var)
         return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
 
+    def theta_and_variance(self, phi) -> tuple[np.ndarray, np.ndarray]:
+        """θ ``(…, dim)`` of φ and σ²(x) ``(…,)``, from ``prior.predict`` alone (:meth:`to_theta` also computes
+        the derivatives that :meth:`vjp` needs): the map of the batched densities."""
+        phi = np.asarray(phi, dtype=float)
+        mean, var = self.prior.predict(phi[..., self._x])
+        theta = phi.copy()
+        theta[..., self._y] = mean + (np.sqrt(var)[..., None] / self.prior.W) * phi[..., self._y]
+        return theta, var
+
     def to_theta(self, phi):
         phi = np.asarray(phi, dtype=float)
         mean, s, _, _ = self._predict(phi[..., self._x])

@@ -273,33 +273,23 @@ class _DeltaDensity(Reparametrized):
     give the same values).
     """
 
-    def __init__(self, posterior: FramePosterior, pose_prior: PosePrior, inverse, ladj, vjp, grad_ladj):
-        prior, params = pose_prior.prior, pose_prior.params
-        super().__init__(posterior, lambda phi: _theta_and_variance(prior, params, phi)[0], inverse, ladj, vjp=vjp,
-                         grad_log_abs_det_jac=grad_ladj)
+    def __init__(self, posterior: FramePosterior, pose_prior: PosePrior, coords: DeltaCoordinates, ladj, grad_ladj):
+        super().__init__(posterior, lambda phi: coords.theta_and_variance(phi)[0], coords.to_phi, ladj,
+                         vjp=coords.vjp, grad_log_abs_det_jac=grad_ladj)
+        self._coords = coords
         self._rest = [c for c in posterior.components if c is not pose_prior]
         self._weight = posterior.prior_weight
         self._pose_prior = pose_prior
 
     def logp_batch(self, us) -> np.ndarray:
         u = as_thetas(us, self.dim, "us")
-        prior, params, w = self._pose_prior.prior, self._pose_prior.params, self._weight
-        theta, var = _theta_and_variance(prior, params, u)
+        prior, w = self._pose_prior.prior, self._weight
+        theta, var = self._coords.theta_and_variance(u)
         lp = sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest)
-        sl = params.slices
+        sl = self._coords.params.slices
         return lp - 0.5 * w * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
             + (1.0 - w * self._pose_prior.variance_weight) * 0.5 * prior.pose_dim * np.log(var) \
             - float(np.sum(np.log(prior.W)))
-
-
-def _theta_and_variance(prior, params: ParameterLayout, phi) -> tuple[np.ndarray, np.ndarray]:
-    """θ ``(…, dim)`` of φ = [G, δ, x] (``y = f(x) + σ(x)/W ⊙ δ``) and σ²(x) ``(…,)``. (DeltaCoordinates.to_theta
-    also computes df/dx, which the batched density does not need.)"""
-    phi = np.asarray(phi, dtype=float)
-    mean, var = prior.predict(phi[..., params.slices["x"]])
-    theta = phi.copy()
-    theta[..., params.slices["y"]] = mean + (np.sqrt(var)[..., None] / prior.W) * phi[..., params.slices["y"]]
-    return theta, var
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
@@ -326,8 +316,8 @@ def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
 
     pose_priors = [c for c in getattr(posterior, "components", ()) if isinstance(c, PosePrior)]
     if isinstance(posterior, FramePosterior) and len(pose_priors) == 1 and pose_priors[0].prior is prior:
-        return _DeltaDensity(posterior, pose_priors[0], coords.to_phi, ladj, coords.vjp, grad_ladj)
-    return Reparametrized(posterior, lambda phi: _theta_and_variance(prior, params, phi)[0], coords.to_phi, ladj,
+        return _DeltaDensity(posterior, pose_priors[0], coords, ladj, grad_ladj)
+    return Reparametrized(posterior, lambda phi: coords.theta_and_variance(phi)[0], coords.to_phi, ladj,
                           vjp=coords.vjp, grad_log_abs_det_jac=grad_ladj)
 
 

@@ -65,6 +65,7 @@ from sgprob.densities import (
 from sgprob.errors import InputError
 from sgprob.inference import map as map_backend
 from sgprob.inference import particle
+from sgprob.inference.coordinates import DeltaCoordinates
 
 __all__ = ["FrameSummary", "PFConfig", "PFModel", "PFState", "init", "step", "track"]
 
@@ -279,11 +280,7 @@ def to_theta(model: PFModel, phi: np.ndarray) -> np.ndarray:
     """``θ = [G, y, x]`` ``(N, dim)`` of particles ``φ = [G, δ, x]`` ``(N, dim)``: ``y = f(x) + σ(x)/W ⊙ δ``."""
     if model.prior is None:
         return phi
-    sl = model.params.slices
-    mean, var = model.prior.predict(phi[:, sl["x"]])
-    theta = phi.copy()
-    theta[:, sl["y"]] = mean + (np.sqrt(var)[:, None] / model.prior.W) * phi[:, sl["y"]]
-    return theta
+    return DeltaCoordinates(model.prior, model.params).theta_and_variance(phi)[0]
 
 
 def _prior_potential(model: PFModel, phi: np.ndarray) -> np.ndarray:
