@@ -277,6 +277,7 @@ class _DeltaDensity(Reparametrized):
         super().__init__(posterior, lambda phi: coords.theta_and_variance(phi)[0], coords.to_phi, ladj,
                          vjp=coords.vjp, grad_log_abs_det_jac=grad_ladj)
         self._coords = coords
+        self._log_w = float(np.sum(np.log(pose_prior.prior.W)))
         self._rest = [c for c in posterior.components if c is not pose_prior]
         self._weight = posterior.prior_weight
         self._pose_prior = pose_prior
@@ -288,8 +289,7 @@ class _DeltaDensity(Reparametrized):
         lp = sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest)
         sl = self._coords.params.slices
         return lp - 0.5 * w * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
-            + (1.0 - w * self._pose_prior.variance_weight) * 0.5 * prior.pose_dim * np.log(var) \
-            - float(np.sum(np.log(prior.W)))
+            + (1.0 - w * self._pose_prior.variance_weight) * 0.5 * prior.pose_dim * np.log(var) - self._log_w
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
