@@ -667,9 +667,10 @@ class RootDrift:
         local = np.einsum("nji,nj->ni", rotation[:-1], np.diff(position, axis=0) / dt[:, None])
         return cls(skeleton, local.mean(axis=0))
 
-    def per_frame(self, G, dt: float) -> np.ndarray:
+    def per_frame(self, G, dt: float, pose=None, before=None) -> np.ndarray:
         """``(…, 6)``: the change of the root channels ``G (…, 6)`` over ``dt`` seconds at the drift
-        velocity (rotations unchanged)."""
+        velocity (rotations unchanged). The mean drift does not depend on the last two poses ``pose``,
+        ``before`` (:class:`PhasedRootDrift` does)."""
         G = np.asarray(G, dtype=float)
         _, rotation = self.skeleton.root_frame_from_channels(G)
         step = float(dt) * rotation @ self.velocity                    # (…, 3) world metres
@@ -724,17 +725,18 @@ class PhasedRootDrift(RootDrift):
         rotation_rates[:, turns] = np.gradient(np.unwrap(G[:, turns], axis=0), t, axis=0)
         return cls(skeleton, mean.velocity, poses, np.gradient(poses, t, axis=0), velocities, rotation_rates)
 
-    def per_frame(self, G, dt: float, pose=None, pose_rate=None) -> np.ndarray:
-        """``(…, 6)``: the change of the root channels ``G (…, 6)`` over ``dt`` seconds at the exemplar's velocity
-        and rotation rates at the phase of ``pose (…, D)`` and ``pose_rate (…, D)`` (rad/s; None: the pose
-        alone); without a pose, :class:`RootDrift`'s mean velocity."""
+    def per_frame(self, G, dt: float, pose=None, before=None) -> np.ndarray:
+        """``(…, 6)``: the change of the root channels ``G (…, 6)`` over ``dt`` seconds (one frame) at the
+        exemplar's velocity and rotation rates at the phase of the last frame's ``pose (…, D)`` and its rate
+        ``(pose − before) / dt`` from the frame before (``before`` None: the pose alone); without a pose,
+        :class:`RootDrift`'s mean velocity."""
         if pose is None:
             return super().per_frame(G, dt)
-        pose = np.asarray(pose, dtype=float)[..., None, :]
-        d2 = np.sum((self.poses - pose) ** 2, axis=-1) / self.pose_width ** 2                 # (…, N)
-        if pose_rate is not None:
-            rate = np.asarray(pose_rate, dtype=float)[..., None, :]
-            d2 = d2 + np.sum((self.pose_rates - rate) ** 2, axis=-1) / self.rate_width ** 2
+        pose = np.asarray(pose, dtype=float)
+        d2 = np.sum((self.poses - pose[..., None, :]) ** 2, axis=-1) / self.pose_width ** 2   # (…, N)
+        if before is not None:
+            rate = (pose - np.asarray(before, dtype=float)) / float(dt)
+            d2 = d2 + np.sum((self.pose_rates - rate[..., None, :]) ** 2, axis=-1) / self.rate_width ** 2
         w = np.exp(-0.5 * (d2 - d2.min(axis=-1, keepdims=True)))
         w /= w.sum(axis=-1, keepdims=True)
         _, rotation = self.skeleton.root_frame_from_channels(np.asarray(G, dtype=float))

@@ -307,7 +307,7 @@ def test_phased_root_drift_follows_the_phase_of_the_motion(walk_prior):
     turns = skeleton.root_translation_axis < 0
     for i, twin in ((6, n - 6), (n - 6, 6)):                             # the same pose, opposite rates
         np.testing.assert_allclose(poses[i], poses[twin])
-        step = drift.per_frame(G[i], dt, poses[i], rates[i])
+        step = drift.per_frame(G[i], dt, poses[i], poses[i] - rates[i] * dt)
         np.testing.assert_allclose(step[turns], dt * (G[i + 1] - G[i - 1])[turns] / (2 * dt), atol=1e-9)
         moved = skeleton.root_frame_from_channels(G[i] + np.where(turns, 0.0, step))[0] - positions[i]
         # The kernel averages neighbours' root-frame velocities, each turned 1/30 rad from the next: ~3e-5 m off.

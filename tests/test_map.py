@@ -142,8 +142,7 @@ def test_the_exemplar_drift_comes_from_the_bundle_meta(walk, walk_obs, cmu_dir):
     # exemplar_drift="phase": the same two predictions, now with the drift at the phase of the last two poses.
     phased = replace(model, drift=map_backend.exemplar_drift(trained, phased=True))
     y = model.params.slices["y"]
-    step = phased.drift.per_frame(G1, 1 / obs.fps, state.history[-1][y],
-                                  (state.history[-1][y] - state.history[-2][y]) * obs.fps)
+    step = phased.drift.per_frame(G1, 1 / obs.fps, state.history[-1][y], state.history[-2][y])
     dynamics = map_backend.frame_posterior(phased, obs.uv[2], obs.confidence[2], state.history).components[-1]
     np.testing.assert_allclose(dynamics.mean[:6] - without.mean[:6], (1 - model.damping_G) * step, atol=1e-12)
     offset = map_backend.gaussian_dynamics(phased, gaussian, state.history[-1])[3]

@@ -132,8 +132,7 @@ def test_log_transition_is_the_dynamics_density(golf, drift):
     if drift == "phase":
         y, dt = sl["y"], model.frame_time
         pose, before = pp.to_theta(model, particles)[:, y], pp.to_theta(model, prev)[:, y]
-        step = np.array([model.drift.per_frame(particles[i, sl["G"]], dt, pose[i], (pose[i] - before[i]) / dt)
-                         for i in range(n)])
+        step = np.array([model.drift.per_frame(particles[i, sl["G"]], dt, pose[i], before[i]) for i in range(n)])
         assert np.abs(step - model.drift.per_frame(particles[:, sl["G"]], dt)).max() > 1e-6   # not the mean drift
     else:
         step = model.drift.per_frame(particles[:, sl["G"]], model.frame_time)

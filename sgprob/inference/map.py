@@ -257,10 +257,7 @@ def _drift_step(model: MapModel, previous: np.ndarray, before: np.ndarray) -> np
     if model.drift is None:
         return None
     root, pose = model.params.slices["G"], model.params.slices["y"]
-    if not isinstance(model.drift, PhasedRootDrift):
-        return model.drift.per_frame(previous[root], model.frame_time)
-    return model.drift.per_frame(previous[root], model.frame_time, previous[pose],
-                                 (previous[pose] - before[pose]) / model.frame_time)
+    return model.drift.per_frame(previous[root], model.frame_time, previous[pose], before[pose])
 
 
 def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, confidence) -> np.ndarray:

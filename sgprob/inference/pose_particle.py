@@ -270,10 +270,10 @@ def _drift_step(model: PFModel, particles: np.ndarray, previous: np.ndarray) -> 
     its states ``φ`` at the last two frames (a :class:`PhasedRootDrift` reads their poses y)."""
     G = particles[:, model.params.slices["G"]]
     if not isinstance(model.drift, PhasedRootDrift):
+        # The mean drift reads no pose: skip the prior's prediction of the particles' poses.
         return model.drift.per_frame(G, model.frame_time)
     y = model.params.slices["y"]
-    pose, before = to_theta(model, particles)[:, y], to_theta(model, previous)[:, y]
-    return model.drift.per_frame(G, model.frame_time, pose, (pose - before) / model.frame_time)
+    return model.drift.per_frame(G, model.frame_time, to_theta(model, particles)[:, y], to_theta(model, previous)[:, y])
 
 
 def to_theta(model: PFModel, phi: np.ndarray) -> np.ndarray:
