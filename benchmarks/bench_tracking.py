@@ -146,10 +146,11 @@ def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=prin
                 "frames_per_s": round(obs.uv.shape[0] / wall, 2),
                 "evaluations_per_frame": round(float(result.extras["n_evaluations"]) / obs.uv.shape[0], 1),
             }
-            # Frames 0 and 1 fit every training pose (batched root fits); from frame 2 on the tracker
-            # runs its per-frame search, whose cost is what an online tracker pays.
+            # Frames 0 and 1 fit every training pose (root fits, then local searches); from frame 2 on the
+            # tracker runs its per-frame search, whose cost is what an online tracker pays.
             evals, runtime = result.extras["evaluations"][2:], result.runtime_s[2:]
             row.update({
+                "first_frames_ms": round(1e3 * float(result.runtime_s[:2].sum()), 1),
                 "evaluations_per_frame_t2": round(float(evals.mean()), 1),
                 "ms_per_evaluation_t2": round(1e3 * float(runtime.sum()) / max(int(evals.sum()), 1), 3),
                 "frames_per_s_t2": round(len(runtime) / float(runtime.sum()), 2),

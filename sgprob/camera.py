@@ -410,12 +410,15 @@ class Camera:
         dist = float(np.max(np.maximum(needed, _MIN_DEPTH) + depth_offset))
         return cls.look_at(centre + dist * axis, centre, up=up, focal=f, image_size=image_size)
 
-    def body_pose(self, points, uv) -> tuple[np.ndarray, np.ndarray, float] | None:
+    def body_pose(self, points, uv, start=None) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The world pose of a rigid body seen in the image (perspective-n-point, ``cv2.solvePnP``).
 
         Args:
             points: (N, 3) points of the body in its own frame, metres, N >= 4 (not all on a line).
             uv: (N, 2) their pixel positions.
+            start: None for the global least-squares pose (SQPnP, then Levenberg-Marquardt); or a world pose
+                ``(rvec (3,), position (3,))`` to refine locally (Levenberg-Marquardt from it, the
+                ``SOLVEPNP_ITERATIVE`` solver with it as the extrinsic guess; ~0.1 ms for 7 points).
         Returns:
             ``(rvec (3,), position (3,), rms)``: the body maps to the world as ``X = R(rvec) p + position``,
             and ``rms`` is the root-mean-square reprojection error in pixels; None when OpenCV finds no
@@ -426,10 +429,17 @@ class Camera:
         if len(p) < 4 or len(q) != len(p):
             raise InputError(f"need >= 4 points and as many pixels, got {len(p)} and {len(q)}")
         try:
-            # SQPnP finds the global least-squares pose without a start; LM then polishes it.
-            ok, rvec, tvec = cv2.solvePnP(p, q, self.K, self.dist, flags=cv2.SOLVEPNP_SQPNP)
-            if ok:
-                rvec, tvec = cv2.solvePnPRefineLM(p, q, self.K, self.dist, rvec, tvec)
+            if start is None:
+                # SQPnP finds the global least-squares pose without a start; LM then polishes it.
+                ok, rvec, tvec = cv2.solvePnP(p, q, self.K, self.dist, flags=cv2.SOLVEPNP_SQPNP)
+                if ok:
+                    rvec, tvec = cv2.solvePnPRefineLM(p, q, self.K, self.dist, rvec, tvec)
+            else:
+                world_rvec, position = (np.asarray(v, dtype=np.float64).reshape(3) for v in start)
+                rvec = cv2.Rodrigues(self._R @ cv2.Rodrigues(world_rvec)[0])[0]
+                tvec = (self._R @ position + self.tvec).reshape(3, 1)
+                ok, rvec, tvec = cv2.solvePnP(p, q, self.K, self.dist, rvec, tvec, useExtrinsicGuess=True,
+                                              flags=cv2.SOLVEPNP_ITERATIVE)
         except cv2.error:
             return None
         if not ok:

@@ -73,6 +73,11 @@ def test_body_pose_recovers_a_rigid_placement(dist_name):
     assert np.linalg.norm(noisy[1] - position) < 0.1 and 1.0 < noisy[2] < 6.0
     with pytest.raises(InputError, match="4 points"):
         cam.body_pose(body[:3], uv[:3])
+    # From a start 0.2 rad and 0.3 m off, the local refinement reaches the same placement.
+    got_rvec, got_position, rms = cam.body_pose(body, uv, start=(rvec + 0.2, position + 0.3))
+    np.testing.assert_allclose(cv2.Rodrigues(got_rvec)[0], R, atol=1e-6)
+    np.testing.assert_allclose(got_position, position, atol=1e-6)
+    assert rms < 1e-4   # OpenCV's iterative solver stops at ~1e-6 px
 
 
 @pytest.mark.parametrize("dist_name", list(DISTORTIONS))

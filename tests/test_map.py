@@ -210,6 +210,35 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     assert n == ends[1][2] + ends[2][2]
 
 
+def test_root_fits_place_every_training_pose_at_its_best_root(walk, walk_obs):
+    """Frame 0's root-only fits (PnP from the init root): each training pose ends at a stationary point of
+    the image term in G - the Gauss-Newton decrement is ~0 - and most gain over the start; y and x are kept."""
+    bundle, _ = walk
+    obs, _ = walk_obs
+    model = map_backend.init(bundle, obs, config=FAST).model
+    likelihood = map_backend.frame_posterior(model, obs.uv[0], obs.confidence[0]).components[0]
+    fitted, evals = map_backend._fit_roots(model, likelihood, model.root_init)
+    start = map_backend._pack(model, np.broadcast_to(model.root_init, (len(fitted), 6)), model.train_y,
+                              model.train_x)
+    np.testing.assert_array_equal(fitted[:, 6:], start[:, 6:])
+    gain = likelihood.logp_batch(fitted) - likelihood.logp_batch(start)
+    assert np.all(gain >= 0) and np.median(gain) > 1.0 and evals == 0
+    sl = model.params.slices["G"]
+    decrement = []
+    for theta in fitted:
+        _, grad, curv = likelihood.logp_grad_and_curvature(theta)
+        decrement.append(grad[sl] @ np.linalg.solve(curv[sl, sl], grad[sl]))
+    # From the walk's init root a couple of poses end where OpenCV's iterations stopped (far from the image's
+    # answer, e.g. turned half round); the best-fitting poses, which the tracker keeps, are converged.
+    assert np.mean(np.array(decrement) < 1e-3) > 0.9
+    best = np.argsort(-likelihood.logp_batch(fitted))[: model.config.init_candidates]
+    assert np.all(np.array(decrement)[best] < 1e-3)
+    # With fewer than 4 visible keypoints PnP is not defined: every pose keeps the start.
+    blind = likelihood.with_observations(obs.uv[0], np.r_[np.ones(3), np.zeros(len(obs.confidence[0]) - 3)])
+    kept, _ = map_backend._fit_roots(model, blind, model.root_init)
+    np.testing.assert_array_equal(kept, start)
+
+
 def test_root_damping_per_translation_and_rotation(walk, walk_obs):
     bundle, _ = walk
     obs, _ = walk_obs

@@ -24,7 +24,7 @@ from sgprob.training import train_prior
 
 KEYPOINTS = ["LeftLeg", "RightLeg", "LeftFoot", "RightFoot", "Head_end", "LeftHand", "RightHand"]
 # A cheaper guiding MAP tracker for frames 0-1 keeps the suite fast; the benchmark uses the defaults.
-FAST_MAP = map_backend.MapConfig(n_starts=1, maxiter=20, init_candidates=1, init_root_iters=20)
+FAST_MAP = map_backend.MapConfig(n_starts=1, maxiter=20, init_candidates=1)
 
 
 def config(**kwargs) -> pp.PFConfig:

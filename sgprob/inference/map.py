@@ -92,8 +92,8 @@ class MapConfig:
         search's included).
     variance_weight: weight of the prior's ``(D/2) ln σ²(x)`` term (:class:`PosePrior`): 1 is the MAP
         of eq. 10, 0 the mode in the non-centred coordinates ``(G, δ, x)``; 0.5 measured best.
-    maxiter: L-BFGS iterations per frame without a prior. init_root_iters: iterations of the root-only
-        fits. init_candidates: training poses kept from the root-only fits of frames 0 and 1.
+    maxiter: L-BFGS iterations per frame without a prior. init_candidates: training poses kept from the
+        root-only fits of frames 0 and 1.
     local_maxiter, local_tol, local_damping: Levenberg-Marquardt steps of the local search, its stopping
         gain (nats predicted by the quadratic model) and its initial damping λ (relative to diag(H)).
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
@@ -120,7 +120,6 @@ class MapConfig:
     n_starts: int = 4
     variance_weight: float = 0.5
     maxiter: int = 60
-    init_root_iters: int = 40
     init_candidates: int = 3
     local_maxiter: int = 50
     local_tol: float = 0.02
@@ -260,6 +259,13 @@ def _drift_step(model: MapModel, previous: np.ndarray, before: np.ndarray) -> np
     return model.drift.per_frame(previous[root], model.frame_time, previous[pose], before[pose])
 
 
+def _rigid_bodies(skeleton, layout, train_y) -> np.ndarray:
+    """Every training pose ``train_y (N, D)`` as a rigid body about its root: joint positions ``(N, J, 3)``
+    with the root at the world origin, unrotated (the body frame of :meth:`Camera.body_pose`)."""
+    origin = skeleton.root_channels_from_pose(np.zeros(3), np.zeros(3))
+    return skeleton.forward(layout.join(np.broadcast_to(origin, (len(train_y), 6)), train_y))
+
+
 def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, confidence) -> np.ndarray:
     """Root channels ``(6,)`` for frame 0 from the image alone, for observations without ``init``.
 
@@ -275,10 +281,8 @@ def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, con
                          "that placing the root from the image needs")
     t = int(usable[0])
     seen = visible[t]
-    origin = skeleton.root_channels_from_pose(np.zeros(3), np.zeros(3))
-    bodies = skeleton.forward(layout.join(np.broadcast_to(origin, (len(train_y), 6)), train_y))
     best = None
-    for body in bodies[:, np.asarray(keypoint_indices)[seen]]:
+    for body in _rigid_bodies(skeleton, layout, train_y)[:, np.asarray(keypoint_indices)[seen]]:
         pose = camera.body_pose(body, uv[t, seen])
         if pose is not None and (best is None or pose[2] < best[2]):
             best = pose
@@ -465,23 +469,31 @@ def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, refe
 def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> tuple[np.ndarray, int]:
     """Fit the root of every training pose to the image (pose fixed) -> ``(θ (N, dim), evaluations)``.
 
-    All N independent 6-parameter problems are solved as one L-BFGS run on their sum, with the
-    batched likelihood gradient: one vectorised kinematics call per iteration instead of N.
+    Each training pose, as a rigid body about its root, is placed by perspective-n-point refined from the
+    root ``G0`` (:meth:`Camera.body_pose` with a start: Levenberg-Marquardt in OpenCV on the squared pixel
+    errors of the visible keypoints, ~0.1 ms a pose; the confidences and the robust variant enter the ranking
+    and the searches that follow). A pose that cannot be placed (fewer than 4 visible keypoints, a placement
+    behind the camera) or whose placement fits the image worse than ``G0`` keeps ``G0``. It spends no evaluation of the posterior. (Before 2026-12-18: one
+    L-BFGS run on the sum of the N likelihoods, ~42 batched evaluations and ~66 ms a frame; docs/tracking.md,
+    "Root fits by perspective-n-point".)
     """
     N = len(model.train_y)
     base = _pack(model, np.broadcast_to(G0, (N, 6)), model.train_y, model.train_x)
-    sl = model.params.slices["G"]
-
-    def objective(flat):
-        thetas = base.copy()
-        thetas[:, sl] = flat.reshape(N, 6)
-        value, grad = likelihood.logp_and_grad_batch(thetas)
-        return -float(value.sum()), -grad[:, sl].ravel()
-
-    res = minimize(objective, base[:, sl].ravel(), jac=True, method="L-BFGS-B",
-                   options={"maxiter": model.config.init_root_iters})
-    base[:, sl] = res.x.reshape(N, 6)
-    return base, int(res.nfev) * N
+    if likelihood.n_visible < 4:
+        return base, 0
+    skeleton = model.skeleton
+    start = tuple(reversed(skeleton.root_pose_from_channels(G0)))          # (rvec, position)
+    bodies = _rigid_bodies(skeleton, model.layout, model.train_y)[:, likelihood.joint_index]
+    placed = [model.camera.body_pose(body, likelihood.uv, start=start) for body in bodies]
+    rows = [i for i, p in enumerate(placed) if p is not None]
+    if rows:
+        rvecs, positions = (np.array([placed[i][k] for i in rows]) for k in (0, 1))
+        fitted = base[rows]
+        fitted[:, model.params.slices["G"]] = skeleton.root_channels_from_pose(positions, rvecs)
+        # From a poor start OpenCV's iterations can end somewhere worse (a body turned half round): keep the start there.
+        better = likelihood.logp_batch(fitted) > likelihood.logp_batch(base[rows])
+        base[np.asarray(rows)[better]] = fitted[better]
+    return base, 0
 
 
 def _first_frames(model: MapModel, likelihood, posterior, G0: np.ndarray, extra=None):
