@@ -541,7 +541,10 @@ class FrameSamples:
     final_theta: (W, dim) the walkers' θ at the last step (near-independent draws, for rank statistics).
     ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
     in steps; acceptance: mean acceptance fraction; n_steps, converged: the run's length and whether
-    the τ rule was met; runtime_s: wall time of mode search + Laplace + sampling.
+    the τ rule was met; runtime_s: wall time of mode search + Laplace + sampling;
+    proposal_components: the t's of the independence proposal (:func:`mixture_proposal`); proposal_ess: the
+    effective sample size ``1 / Σ w²`` of the normalised importance weights of its last round of draws (of
+    ``McmcConfig.proposal_draws``): how well the proposal covers the posterior.
     """
 
     theta: np.ndarray
@@ -553,6 +556,8 @@ class FrameSamples:
     n_steps: int
     converged: bool
     runtime_s: float
+    proposal_components: int
+    proposal_ess: float
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
 
 
@@ -699,6 +704,7 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
                         final_theta=to_theta(result.state.coords), ess=result.ess, tau=result.tau,
                         acceptance=float(np.mean(result.acceptance_fraction)), n_steps=result.n_steps,
                         converged=result.converged, runtime_s=time.perf_counter() - started,
+                        proposal_components=len(components), proposal_ess=float(1.0 / np.sum(weights ** 2)),
                         result=result if keep_result else None)
 
 

@@ -1,0 +1,75 @@
+"""Why some golf frames need the MCMC's whole step budget (docs/uncertainty.md, "The frames that run to max_steps").
+
+The golf sequence of ``bench_mcmc_tracking.py --parts cost`` (SGPLVM, q = 2, 80 frames) is tracked by MAP,
+then the chosen frames are sampled as ``pose_mcmc.track(..., history="map")`` samples them (each frame's own
+generator, so a frame gives the same chain as in that run). Per frame: time, steps, the largest τ, the
+smallest ESS, acceptance, the independence proposal's components and the effective sample size of its last
+round of importance draws, and the shape of the posterior the chain found, in the Laplace-whitened
+coordinates u that the independence proposal is built on (a Gaussian posterior would have identity
+covariance there): the range of the eigenvalues of the draws' covariance, the distance of their mean from
+the mode, and the range of σ²(x) over the draws against σ²(x) at the mode.
+
+Run::
+
+    PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 8,14,48,49,51,68
+    PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 14,49,51 --config '{"proposal_df": 8}'
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+from dataclasses import replace
+
+import bench_mcmc_tracking
+import numpy as np
+
+from sgprob.inference import map as map_backend
+from sgprob.inference import mcmc
+from sgprob.inference import pose_mcmc as pm
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", default="8,14,48,49,51,68", help="comma-separated frames of the 80")
+    parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields")
+    args = parser.parse_args(argv)
+    frames = [int(f) for f in args.frames.split(",")]
+    bundle, obs, truth = bench_mcmc_tracking.golf(80)
+    config = replace(pm.McmcConfig(**json.loads(args.config)), history="map")
+    state = map_backend.init(bundle, obs, config=config.map_config)
+    histories, estimates = [], []
+    for t in range(obs.uv.shape[0]):
+        histories.append(state.history)
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+        estimates.append(state.estimate.theta)
+    model = state.model
+    rngs = mcmc.spawn_generators(np.random.default_rng(0), len(estimates))   # as track(rng=0) spawns them
+    x = model.params.slices["x"]
+    print("frame   s  steps  tau  ESS  accept | proposal: t's  ESS | draws in u: cov eigenvalues  |mean|"
+          " | sigma2(x): draws (5-95 %)  mode | MPJPE mm")
+    for t in frames:
+        posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], histories[t],
+                                                config.variance_weight)
+        fs = pm.sample_frame(posterior, estimates[t], model.prior, model.params, config, rngs[t], keep_result=True)
+        u = fs.result.samples
+        eig = np.linalg.eigvalsh(np.cov(u.T))
+        var = model.prior.predict(fs.theta[:, x])[1]
+        var_mode = float(model.prior.predict(fs.mode[None, x])[1][0])
+        joints = model.skeleton.forward(model.layout.join(fs.theta[:, model.params.slices["G"]],
+                                                          fs.theta[:, model.params.slices["y"]]))
+        error = np.linalg.norm(joints.mean(axis=0) - truth.joints3d[t], axis=-1).mean() * 1000
+        print(f"{t:5d} {fs.runtime_s:4.2f} {fs.n_steps:5d} {fs.tau.max():4.0f} {fs.ess.min():4.0f} {fs.acceptance:6.3f}"
+              f" | {fs.proposal_components:2d} {fs.proposal_ess:6.1f}"
+              f" | {eig.min():5.2f}-{eig.max():5.2f} {np.linalg.norm(u.mean(axis=0)):5.2f}"
+              f" | {np.quantile(var, 0.05):.4f}-{np.quantile(var, 0.95):.4f} {var_mode:.4f} | {error:5.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
