@@ -471,11 +471,12 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
 
     Each training pose, as a rigid body about its root, is placed by perspective-n-point refined from the
     root ``G0`` (:meth:`Camera.body_pose` with a start: Levenberg-Marquardt in OpenCV on the squared pixel
-    errors of the visible keypoints, ~0.1 ms a pose; the confidences and the robust variant enter the ranking
-    and the searches that follow). A pose that cannot be placed (fewer than 4 visible keypoints, a placement
-    behind the camera) or whose placement fits the image worse than ``G0`` keeps ``G0``. It spends no evaluation of the posterior. (Before 2026-12-18: one
-    L-BFGS run on the sum of the N likelihoods, ~42 batched evaluations and ~66 ms a frame; docs/tracking.md,
-    "Root fits by perspective-n-point".)
+    errors of the visible keypoints, ~0.1 ms a pose); the confidences and the robust variant enter the
+    ranking and the searches that follow. A pose keeps ``G0`` where it cannot be placed (fewer than 4 visible
+    keypoints, a placement behind the camera) or where its placement fits the image worse than ``G0`` (from a
+    poor start OpenCV's iterations can end with the body turned half round). No evaluation of the frame
+    posterior is counted. (Before 2026-12-18: one L-BFGS run on the sum of the N likelihoods, ~42 batched
+    evaluations and ~66 ms a frame; docs/tracking.md, "Root fits by perspective-n-point".)
     """
     N = len(model.train_y)
     base = _pack(model, np.broadcast_to(G0, (N, 6)), model.train_y, model.train_x)
@@ -485,14 +486,13 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
     start = tuple(reversed(skeleton.root_pose_from_channels(G0)))          # (rvec, position)
     bodies = _rigid_bodies(skeleton, model.layout, model.train_y)[:, likelihood.joint_index]
     placed = [model.camera.body_pose(body, likelihood.uv, start=start) for body in bodies]
-    rows = [i for i, p in enumerate(placed) if p is not None]
-    if rows:
+    rows = np.array([i for i, pose in enumerate(placed) if pose is not None], dtype=int)
+    if rows.size:
         rvecs, positions = (np.array([placed[i][k] for i in rows]) for k in (0, 1))
         fitted = base[rows]
         fitted[:, model.params.slices["G"]] = skeleton.root_channels_from_pose(positions, rvecs)
-        # From a poor start OpenCV's iterations can end somewhere worse (a body turned half round): keep the start there.
         better = likelihood.logp_batch(fitted) > likelihood.logp_batch(base[rows])
-        base[np.asarray(rows)[better]] = fitted[better]
+        base[rows[better]] = fitted[better]
     return base, 0
 
 
