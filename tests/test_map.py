@@ -217,12 +217,12 @@ def test_root_fits_place_every_training_pose_at_its_best_root(walk, walk_obs):
     obs, _ = walk_obs
     model = map_backend.init(bundle, obs, config=FAST).model
     likelihood = map_backend.frame_posterior(model, obs.uv[0], obs.confidence[0]).components[0]
-    fitted, evals = map_backend._fit_roots(model, likelihood, model.root_init)
+    fitted = map_backend._fit_roots(model, likelihood, model.root_init)
     start = map_backend._pack(model, np.broadcast_to(model.root_init, (len(fitted), 6)), model.train_y,
                               model.train_x)
     np.testing.assert_array_equal(fitted[:, 6:], start[:, 6:])
     gain = likelihood.logp_batch(fitted) - likelihood.logp_batch(start)
-    assert np.all(gain >= 0) and np.median(gain) > 1.0 and evals == 0
+    assert np.all(gain >= 0) and np.median(gain) > 1.0
     sl = model.params.slices["G"]
     decrement = []
     for theta in fitted:
@@ -235,7 +235,7 @@ def test_root_fits_place_every_training_pose_at_its_best_root(walk, walk_obs):
     assert np.all(np.array(decrement)[best] < 1e-3)
     # With fewer than 4 visible keypoints PnP is not defined: every pose keeps the start.
     blind = likelihood.with_observations(obs.uv[0], np.r_[np.ones(3), np.zeros(len(obs.confidence[0]) - 3)])
-    kept, _ = map_backend._fit_roots(model, blind, model.root_init)
+    kept = map_backend._fit_roots(model, blind, model.root_init)
     np.testing.assert_array_equal(kept, start)
 
 

@@ -466,22 +466,22 @@ def _search(model: MapModel, posterior: FramePosterior, starts: np.ndarray, refe
     return theta, value, evals, doubtful
 
 
-def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> tuple[np.ndarray, int]:
-    """Fit the root of every training pose to the image (pose fixed) -> ``(θ (N, dim), evaluations)``.
+def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarray) -> np.ndarray:
+    """Fit the root of every training pose to the image (pose fixed) -> θ ``(N, dim)``.
 
     Each training pose, as a rigid body about its root, is placed by perspective-n-point refined from the
     root ``G0`` (:meth:`Camera.body_pose` with a start: Levenberg-Marquardt in OpenCV on the squared pixel
     errors of the visible keypoints, ~0.1 ms a pose); the confidences and the robust variant enter the
     ranking and the searches that follow. A pose keeps ``G0`` where it cannot be placed (fewer than 4 visible
     keypoints, a placement behind the camera) or where its placement fits the image worse than ``G0`` (from a
-    poor start OpenCV's iterations can end with the body turned half round). No evaluation of the frame
-    posterior is counted. (Before 2026-12-18: one L-BFGS run on the sum of the N likelihoods, ~42 batched
+    poor start OpenCV's iterations can end with the body turned half round). It spends no evaluation of the
+    frame posterior. (Before 2026-12-18: one L-BFGS run on the sum of the N likelihoods, ~42 batched
     evaluations and ~66 ms a frame; docs/tracking.md, "Root fits by perspective-n-point".)
     """
     N = len(model.train_y)
     base = _pack(model, np.broadcast_to(G0, (N, 6)), model.train_y, model.train_x)
     if likelihood.n_visible < 4:
-        return base, 0
+        return base
     skeleton = model.skeleton
     start = tuple(reversed(skeleton.root_pose_from_channels(G0)))          # (rvec, position)
     bodies = _rigid_bodies(skeleton, model.layout, model.train_y)[:, likelihood.joint_index]
@@ -493,17 +493,16 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
         fitted[:, model.params.slices["G"]] = skeleton.root_channels_from_pose(positions, rvecs)
         better = likelihood.logp_batch(fitted) > likelihood.logp_batch(base[rows])
         base[rows[better]] = fitted[better]
-    return base, 0
+    return base
 
 
 def _first_frames(model: MapModel, likelihood, posterior, G0: np.ndarray, extra=None):
     """Frames 0 and 1: root-only fits of all training poses, then the local search (without a prior:
     L-BFGS) from the best few, keeping the best end point."""
-    fitted, evals = _fit_roots(model, likelihood, G0)
+    fitted = _fit_roots(model, likelihood, G0)
     ranked = fitted[np.argsort(-posterior.logp_batch(fitted))[: model.config.init_candidates]]
     starts = ranked if extra is None else np.vstack([extra[None], ranked])
-    best, best_value, n = _best_of(model, posterior, starts, _local_search if model.prior is not None else _lbfgs_search)
-    return best, best_value, evals + n
+    return _best_of(model, posterior, starts, _local_search if model.prior is not None else _lbfgs_search)
 
 
 def _latent_starts(model: MapModel, G_hat, y_hat, history) -> np.ndarray:
