@@ -7,12 +7,14 @@ with lens distortion on two of them), its own noise, dropout and ``null`` entrie
 by hand; some files carry a perturbed ``init`` (10 cm, 0.05 rad), two none (the trackers then place the root
 from the image). The ground truth files hold only ``joint_names`` and ``joints3d``. The 3D joints come from
 sgprob's motion readers and forward kinematics (``simulate(noise=0)``). Models are trained, and files
-tracked, with ``sgprob train`` / ``sgprob track``; the errors are computed here with numpy, not by ``sgprob
-evaluate``.
+tracked, with ``sgprob train`` / ``sgprob track``; the errors - and, for the backends that give intervals,
+the coverage of the true joint coordinates by ``[q05, q95]`` and the intervals' mean width - are computed
+here with numpy, not by ``sgprob evaluate``.
 
-Run (2 cores, about a minute)::
+Run (2 cores, about a minute with the MAP tracker; ``--backend mcmc`` about 20 minutes)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_external.py --out external.json
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_external.py --backend mcmc --priors sgplvm,pca
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -96,20 +98,42 @@ def write_files(name, spec, motion, folder: Path) -> dict:
     return paths
 
 
-def score(truth_path: Path, result_path: Path) -> dict:
-    """MPJPE (mm) over the truth's joints that the result names, root-relative MPJPE and the worst frame."""
+def score(truth_path: Path, result_path: Path, obs_path: Path) -> dict:
+    """MPJPE (mm) over the truth's joints that the result names, root-relative MPJPE and the worst frame; with
+    quantiles in the result, the share of true coordinates inside ``[q05, q95]`` and the mean width (mm); and
+    the fit of the estimate to the file's keypoints: the median over frames of their RMS residual (px) and the
+    frames above 2 √2 σ_e (σ_e = 3 px), from the file's own camera with ``cv2.projectPoints``."""
     with np.load(truth_path, allow_pickle=False) as t, np.load(result_path, allow_pickle=False) as r:
         names = [str(n) for n in r["joint_names"]]
         true = t["joints3d"][:, [[str(n) for n in t["joint_names"]].index(n) for n in names]]
         est = r["joints3d"]
+        bounds = (r["joints3d_q05"], r["joints3d_q95"]) if "joints3d_q05" in r.files else None
+    doc = json.loads(obs_path.read_text())
+    camera = doc["camera"]
+    frames = np.array([[[np.nan if v is None else v for v in kp] for kp in frame] for frame in doc["frames"]])
+    points = est[:, [names.index(k) for k in doc["keypoints"]]]
+    uv, _ = cv2.projectPoints(points.reshape(-1, 3), np.array(camera["rvec"], float), np.array(camera["tvec"], float),
+                              np.array(camera["K"], float), np.array(camera["dist"], float))
+    sq = np.sum((uv.reshape(points.shape[:2] + (2,)) - frames[..., :2]) ** 2, axis=-1)
+    seen = (frames[..., 2] > 0) & np.isfinite(sq)
+    rms = np.sqrt(np.where(seen, sq, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1))
     err = 1000.0 * np.linalg.norm(est - true, axis=-1)
     rel = 1000.0 * np.linalg.norm((est - est[:, :1]) - (true - true[:, :1]), axis=-1)
-    return {"mpjpe_mm": round(float(err.mean()), 1), "root_relative_mm": round(float(rel.mean()), 1),
-            "worst_frame_mm": round(float(err.mean(axis=1).max()), 1)}
+    out = {"mpjpe_mm": round(float(err.mean()), 1), "root_relative_mm": round(float(rel.mean()), 1),
+           "worst_frame_mm": round(float(err.mean(axis=1).max()), 1),
+           "image_rms_px": round(float(np.median(rms[seen.any(axis=1)])), 1),
+           "image_misfit_frames": int(np.sum(seen.any(axis=1) & (rms > 2 * np.sqrt(2) * 3.0)))}
+    if bounds is not None:
+        lo, hi = bounds
+        out["coverage_90"] = round(float(np.mean((lo <= true) & (true <= hi))), 3)
+        out["interval_width_mm"] = round(1000.0 * float(np.mean(hi - lo)), 1)
+    return out
 
 
-def run(folder: Path, log=print, config: str | None = None) -> list[dict]:
-    """``config``: JSON overrides passed to every ``sgprob track`` (``--config``)."""
+def run(folder: Path, log=print, config: str | None = None, backend: str = "map",
+        priors=("sgplvm", "pca", "none")) -> list[dict]:
+    """``config``: JSON overrides passed to every ``sgprob track`` (``--config``); ``backend``: its
+    ``--backend``; ``priors``: which of the SGPLVM, PCA and no-prior runs to make."""
     d = data_dir()
     skeleton = read_asf(d / "35" / "35.asf")
     golf = read_bvh(d / "golf" / "cmuGolf.bvh")
@@ -127,16 +151,16 @@ def run(folder: Path, log=print, config: str | None = None) -> list[dict]:
         motion = golf if spec[0] == "golf" else read_gpmat_mat(d / "35" / "cmu35WalkJog.mat", skeleton, trial=spec[0])
         paths = write_files(name, spec, motion, folder)
         family = "golf" if spec[0] == "golf" else "walk"
-        for prior in ("sgplvm", "pca", "none"):
+        for prior in priors:
             result = folder / f"{name}_{prior}.npz"
             args = ["track", "--model", str(models[(family, "sgplvm" if prior == "none" else prior)]),
-                    "--observations", str(paths["obs"]), "--out", str(result), "--quiet"] \
+                    "--observations", str(paths["obs"]), "--out", str(result), "--quiet", "--backend", backend] \
                 + (["--config", config] if config else [])
             started = time.perf_counter()
             code = sgprob(args + (["--no-prior"] if prior == "none" else []))
             row = {"file": name, "prior": prior, "exit": code, "wall_s": round(time.perf_counter() - started, 2)}
             if code == 0:
-                row.update(score(paths["truth"], result))
+                row.update(score(paths["truth"], result, paths["obs"]))
             rows.append(row)
             log(json.dumps(row))
     return rows
@@ -147,19 +171,35 @@ def main(argv=None) -> int:
     parser.add_argument("--workdir", type=Path, help="where the files go (default: a temporary folder)")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
     parser.add_argument("--config", help="JSON overrides of the tracker's configuration, passed to sgprob track")
+    parser.add_argument("--backend", choices=["map", "mcmc", "pf"], default="map")
+    parser.add_argument("--priors", default="sgplvm,pca,none", help="comma-separated: sgplvm, pca, none")
     args = parser.parse_args(argv)
+    priors = args.priors.split(",")
+    if not set(priors) <= {"sgplvm", "pca", "none"}:
+        parser.error(f"--priors: unknown {sorted(set(priors) - {'sgplvm', 'pca', 'none'})}")
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.workdir or Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        rows = run(folder, config=args.config)
-    print("| file | SGPLVM q=2 | PCA q=2 | no prior |\n|---|---|---|---|")
+        rows = run(folder, config=args.config, backend=args.backend, priors=priors)
+    titles = {"sgplvm": "SGPLVM q=2", "pca": "PCA q=2", "none": "no prior"}
+    print(f"{args.backend}: MPJPE / root-relative / worst frame (mm); with intervals, coverage of [q05, q95] / width"
+          " (mm); image fit: median RMS residual, frames above 8.5 px")
+    print("| file | " + " | ".join(titles[p] for p in priors) + " |\n" + "|---" * (len(priors) + 1) + "|")
     for name in FILES:
-        cells = [next(r for r in rows if r["file"] == name and r["prior"] == p) for p in ("sgplvm", "pca", "none")]
-        print(f"| {name} | " + " | ".join(f"{c['mpjpe_mm']:.0f} / {c['root_relative_mm']:.0f} / {c['worst_frame_mm']:.0f}"
-                                          if c["exit"] == 0 else f"exit {c['exit']}" for c in cells) + " |")
+        cells = [next(r for r in rows if r["file"] == name and r["prior"] == p) for p in priors]
+        print(f"| {name} | " + " | ".join(_cell(c) for c in cells) + " |")
     if args.out:
         args.out.write_text(json.dumps({"rows": rows}, indent=1))
     return 0 if all(r["exit"] == 0 for r in rows) else 1
+
+
+def _cell(row: dict) -> str:
+    if row["exit"] != 0:
+        return f"exit {row['exit']}"
+    text = f"{row['mpjpe_mm']:.0f} / {row['root_relative_mm']:.0f} / {row['worst_frame_mm']:.0f}"
+    if "coverage_90" in row:
+        text += f"; {row['coverage_90']:.2f} / {row['interval_width_mm']:.0f}"
+    return text + f"; {row['image_rms_px']:.1f} px, {row['image_misfit_frames']} misfit"
 
 
 if __name__ == "__main__":

@@ -150,8 +150,21 @@ def cmd_track(args: argparse.Namespace) -> str:
     per_frame = float(np.mean(result.runtime_s)) if len(result.runtime_s) else 0.0
     return (
         f"tracked {len(result.joints3d)} frames with {args.backend} "
-        f"({result.prior} prior, {per_frame * 1e3:.1f} ms/frame) -> {args.out}"
+        f"({result.prior} prior, {per_frame * 1e3:.1f} ms/frame) -> {args.out}; "
+        + _image_fit_summary(result.extras["reprojection_rms_px"], float(result.extras["sigma_px"]))
     )
+
+
+def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:
+    from sgprob.results import MISFIT_FACTOR, image_misfit
+
+    misfit = image_misfit(rms_px, sigma_px)
+    text = (f"keypoints fitted to {np.nanmedian(rms_px):.1f} px RMS (median; {np.sqrt(2) * sigma_px:.1f} expected), "
+            if np.any(np.isfinite(rms_px)) else "no keypoint visible, ")
+    text += f"{int(misfit.sum())} of {len(rms_px)} frames above {MISFIT_FACTOR * np.sqrt(2) * sigma_px:.1f} px"
+    if misfit.mean() > 0.25:
+        text += " - the motion, skeleton or keypoints may not match the model (docs/uncertainty.md, 'Image fit')"
+    return text
 
 
 def cmd_evaluate(args: argparse.Namespace) -> str:

@@ -17,10 +17,11 @@ sampling backends write and makes a figure for each that is present; what is mis
 | ``acceptance`` | (T,) or (T, W) | per-frame acceptance fraction |
 | ``autocorr_time`` | (T,) or (T, n) | per-frame integrated autocorrelation time |
 | ``joints3d_q05``/``q95`` | (T, J, 3) | interval widths; coverage of the truth |
+| ``reprojection_rms_px``, ``sigma_px`` | (T,), () | the fit of the point estimate to the keypoints, against the misfit threshold (σ_e: 3 px without ``sigma_px``) |
 
 Files written to DIR (each only when its inputs exist): ``trace_latent.png``, ``autocorr_latent.png``,
 ``corner_latent.png``, ``corner_joints.png``, ``ess.png``, ``interval_width.png``, ``coverage.png``,
-``uncertainty.png`` and always ``summary.json``. Trace, autocorrelation and corner plots use ArviZ on an
+``image_fit.png``, ``uncertainty.png`` and always ``summary.json``. Trace, autocorrelation and corner plots use ArviZ on an
 ``InferenceData`` built from the samples (ArviZ chains = the stored chains, or one chain).
 """
 
@@ -39,6 +40,7 @@ import numpy as np
 
 from sgprob.errors import InputError, SgprobError
 from sgprob.plots import plot_uncertainty, result_arrays
+from sgprob.results import MISFIT_FACTOR, image_misfit
 
 __all__ = ["diagnose", "main"]
 
@@ -294,6 +296,15 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
             axes[1].set_ylabel("coverage over frames")
             fig.suptitle(f"coverage of the truth: {summary['coverage_90']:.3f} (nominal 0.90)", fontsize=10)
             _save(fig, out / "coverage.png", files)
+    if "reprojection_rms_px" in res:
+        rms = np.asarray(res["reprojection_rms_px"], dtype=float)
+        sigma_px = np.asarray(res.get("sigma_px", 3.0), dtype=float)
+        if rms.shape != (T,) or sigma_px.shape != () or not sigma_px > 0:
+            raise InputError(f"reprojection_rms_px must have shape ({T},) and sigma_px be one positive number, "
+                             f"got {rms.shape} and {sigma_px!r}")
+        _image_fit_panel(rms, float(sigma_px), summary, out, files)
+    else:
+        missing.append("reprojection_rms_px")
     band = dict(res)
     if q05 is not None:
         band["joints3d_q05"], band["joints3d_q95"] = np.asarray(q05), np.asarray(q95)
@@ -305,6 +316,25 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
     with open(out / "summary.json", "w", encoding="utf-8") as fh:
         json.dump(_json_ready(summary), fh, indent=2, allow_nan=False)
     return summary
+
+
+def _image_fit_panel(rms: np.ndarray, sigma_px: float, summary: dict, out: Path, files: list[str]) -> None:
+    """The fit of the point estimate to the keypoints, frame by frame (:func:`sgprob.results.image_fit`), against
+    what the likelihood's noise gives at the true pose and the misfit threshold."""
+    threshold = MISFIT_FACTOR * np.sqrt(2.0) * sigma_px
+    misfit = image_misfit(rms, sigma_px)
+    summary["reprojection_rms_px"] = _stats(rms)
+    summary["image_misfit"] = {"threshold_px": threshold, "frames": np.flatnonzero(misfit).tolist(),
+                               "fraction": float(misfit.mean()) if len(rms) else 0.0}
+    fig, ax = plt.subplots(figsize=(8, 2.6))
+    ax.plot(rms, lw=1.2, label="RMS residual of the point estimate")
+    ax.axhline(np.sqrt(2.0) * sigma_px, color="k", ls=":", lw=0.8, label="√2 σ_e (the truth, on average)")
+    ax.axhline(threshold, color="r", ls="--", lw=0.8, label=f"misfit threshold ({threshold:.1f} px)")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("px")
+    ax.legend(fontsize=7)
+    fig.suptitle(f"image fit: {int(misfit.sum())} of {len(rms)} frames above the threshold", fontsize=10)
+    _save(fig, out / "image_fit.png", files)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

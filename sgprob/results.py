@@ -1,4 +1,5 @@
-"""Tracking results: the ``sgprob-result/1`` NPZ file and evaluation metrics against a ground truth.
+"""Tracking results: the ``sgprob-result/1`` NPZ file, evaluation metrics against a ground truth, and the fit
+of a result to its observations (:func:`image_fit`, which needs no ground truth).
 
 The file layout is the table of ``shared/spec/formats.md``. Required keys: ``joint_names``, ``joints3d``,
 ``root``, ``backend``, ``prior``. Optional: ``joints3d_q05`` and ``joints3d_q95`` (both or neither), ``latent``,
@@ -22,9 +23,13 @@ import numpy as np
 
 from .errors import FormatError, InputError
 
-__all__ = ["RESULT_FORMAT", "TrackingResult", "load_result", "evaluate"]
+__all__ = ["MISFIT_FACTOR", "RESULT_FORMAT", "TrackingResult", "evaluate", "image_fit", "image_misfit",
+           "load_result"]
 
 RESULT_FORMAT = "sgprob-result/1"
+# A frame's keypoints are "misfit" when their RMS residual exceeds this many times √2 σ_e, the RMS that the
+# likelihood's own noise gives at the true pose (docs/uncertainty.md, "Image fit").
+MISFIT_FACTOR = 2.0
 
 _REQUIRED_STRINGS = ("backend", "prior")
 # name -> shape pattern; 'T', 'J' must agree across keys, 'q', 'D' are free, ints are fixed sizes.
@@ -281,3 +286,36 @@ def evaluate(truth: TrackingResult, result: TrackingResult) -> dict[str, Any]:
         }
         metrics["mean_interval_width_mm"] = float((hi - lo)[ok].mean() * 1000.0) if ok.any() else float("nan")
     return metrics
+
+
+def image_fit(result: TrackingResult, observations) -> np.ndarray:
+    """``(T,)`` RMS pixel distance, per frame, between the observed keypoints and the projection of the
+    result's point estimate ``joints3d``: a check of the fit that needs no ground truth.
+
+    Keypoints with confidence 0 or a NaN position are left out; a frame with none (or whose estimate has
+    non-finite keypoint positions) gives NaN. Under the likelihood's noise model (σ_e per coordinate) the
+    true pose has an RMS of about ``√2 σ_e``; frames far above it are ones the model could not make match the
+    image (:func:`image_misfit`): a motion outside the prior's range, another skeleton, mislabelled keypoints.
+    An image-consistent wrong answer (the depth or mirror ambiguities of one view) fits as well as the truth.
+    """
+    names = [str(n) for n in result.joint_names]
+    unknown = [k for k in observations.keypoints if k not in names]
+    if unknown:
+        raise InputError(f"the result has no joints named {unknown} (the observations' keypoints)")
+    T = len(observations.uv)
+    if result.n_frames != T:
+        raise InputError(f"the result has {result.n_frames} frames, the observations {T}")
+    points = result.joints3d[:, [names.index(k) for k in observations.keypoints]]
+    finite = np.all(np.isfinite(points), axis=-1)
+    projected = observations.camera.project(np.where(finite[..., None], points, 0.0))
+    sq = np.sum((projected - observations.uv) ** 2, axis=-1)
+    visible = (observations.confidence > 0) & np.isfinite(sq)
+    counts = visible.sum(axis=1)
+    rms = np.sqrt(np.where(visible, sq, 0.0).sum(axis=1) / np.maximum(counts, 1))
+    return np.where((counts > 0) & np.all(finite | ~visible, axis=1), rms, np.nan)
+
+
+def image_misfit(rms_px, sigma_px: float) -> np.ndarray:
+    """``(T,)`` bool: frames whose :func:`image_fit` exceeds ``MISFIT_FACTOR · √2 · sigma_px`` (NaN: False)."""
+    rms_px = np.asarray(rms_px, dtype=float)
+    return np.nan_to_num(rms_px, nan=0.0) > MISFIT_FACTOR * np.sqrt(2.0) * float(sigma_px)

@@ -6,6 +6,8 @@ this module only chooses one and passes on the options that backend understands.
 
 from __future__ import annotations
 
+import numpy as np
+
 from sgprob.errors import InputError
 
 BACKENDS = ("map", "mcmc", "pf")
@@ -56,19 +58,31 @@ def track(bundle, observations, backend: str = "map", use_prior: bool = True, rn
 
     ``particles`` is the particle-filter size; ``n_jobs`` the worker processes of the MCMC backend;
     ``config`` the backend's own settings (``MapConfig``, ``McmcConfig`` or ``PFConfig``), defaults when None.
+    The result's extras get ``reprojection_rms_px (T,)``, the fit of the point estimate to the keypoints
+    (:func:`sgprob.results.image_fit`), and ``sigma_px``, the keypoint noise the backend assumed.
     """
+    from sgprob.results import image_fit
+
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    config = config if config is not None else backend_config(backend)
     if backend == "map":
         from sgprob.inference.map import track as track_map
 
-        return track_map(bundle, observations, use_prior=use_prior, rng=rng, progress=progress, config=config)
-    if backend == "mcmc":
+        result = track_map(bundle, observations, use_prior=use_prior, rng=rng, progress=progress, config=config)
+        sigma_px = config.sigma_px
+    elif backend == "mcmc":
         from sgprob.inference.pose_mcmc import track as track_mcmc
 
-        return track_mcmc(bundle, observations, use_prior=use_prior, rng=rng, progress=progress, n_jobs=n_jobs,
-                          config=config)
-    if backend == "pf":
+        result = track_mcmc(bundle, observations, use_prior=use_prior, rng=rng, progress=progress, n_jobs=n_jobs,
+                            config=config)
+        sigma_px = config.map_config.sigma_px
+    else:
         from sgprob.inference.pose_particle import track as track_pf
 
-        return track_pf(bundle, observations, use_prior=use_prior, rng=rng, progress=progress,
-                        n_particles=particles, config=config)
-    raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        result = track_pf(bundle, observations, use_prior=use_prior, rng=rng, progress=progress,
+                          n_particles=particles, config=config)
+        sigma_px = config.sigma_px
+    result.extras["reprojection_rms_px"] = image_fit(result, observations)
+    result.extras["sigma_px"] = np.float64(sigma_px)
+    return result

@@ -44,7 +44,8 @@ def files(tmp_path_factory):
         joint_names=NAMES, joints3d=s3d.mean(1), root=np.zeros((T, 6)), backend="mcmc", prior="sgplvm",
         joints3d_q05=q05, joints3d_q95=q95,
         extras=dict(samples_latent=lat, samples3d=s3d, ess=rng.uniform(50, 200, (T, Q)),
-                    acceptance=rng.uniform(0.2, 0.5, T), autocorr_time=rng.uniform(5, 20, T), chains=np.int64(3)))
+                    acceptance=rng.uniform(0.2, 0.5, T), autocorr_time=rng.uniform(5, 20, T), chains=np.int64(3),
+                    reprojection_rms_px=np.array([3.5, 4.0, 12.0, np.nan, 4.4]), sigma_px=np.float64(3.0)))
     full.save(d / "full.npz")
     # Truth that is inside [q05, q95] exactly for the first two joints and outside for the others.
     covered = np.where(np.arange(J)[None, :, None] < 2, 0.5 * (q05 + q95), q95 + 1.0)
@@ -59,7 +60,7 @@ def test_full_result_writes_every_figure(files, tmp_path):
     out = tmp_path / "diag"
     summary = diagnose(files / "full.npz", out, truth=files / "truth.npz", frames=[1, 3])
     for name in ("trace_latent.png", "autocorr_latent.png", "corner_latent.png", "corner_joints.png", "ess.png",
-                 "interval_width.png", "coverage.png", "uncertainty.png", "summary.json"):
+                 "interval_width.png", "coverage.png", "image_fit.png", "uncertainty.png", "summary.json"):
         assert (out / name).stat().st_size > (500 if name.endswith(".json") else 2000), name
         assert name in summary["files"]
     img = mpimg.imread(out / "trace_latent.png")
@@ -71,6 +72,10 @@ def test_full_result_writes_every_figure(files, tmp_path):
     # AR(1) draws with rho = 0.8 have an ESS well below the number of draws.
     assert all(e < 0.6 * S for e in summary["arviz"]["x_t1"]["ess_bulk"])
     assert summary["missing"] == []
+    # Frame 2's 12 px is above the misfit threshold 2 √2 σ_e = 8.5 px; frame 3 has no fit.
+    assert summary["image_misfit"]["frames"] == [2]
+    assert summary["image_misfit"]["threshold_px"] == pytest.approx(2 * np.sqrt(2) * 3.0)
+    assert summary["reprojection_rms_px"]["max"] == 12.0
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["coverage_90"] == pytest.approx(0.5) and on_disk["ess"]["min"] >= 50
 
@@ -81,6 +86,14 @@ def test_result_without_samples_degrades_gracefully(files, tmp_path):
     for key in ("samples_latent", "samples3d", "ess", "acceptance", "autocorr_time", "joints3d_q05/joints3d_q95"):
         assert key in summary["missing"]
     assert "coverage_90" not in summary and summary["mpjpe_mm"] > 0
+
+
+def test_a_malformed_image_fit_is_refused_by_name(files, tmp_path):
+    data = dict(np.load(files / "map.npz"))
+    data["reprojection_rms_px"] = np.ones(T + 1)
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(InputError, match="reprojection_rms_px"):
+        diagnose(tmp_path / "bad.npz", tmp_path / "d")
 
 
 def test_summary_is_strict_json_with_nan_statistics(files, tmp_path):

@@ -12,7 +12,15 @@ from sgprob.camera import Camera
 from sgprob.errors import FormatError, InputError
 from sgprob.mocap.motion import Motion
 from sgprob.mocap.skeleton import Skeleton
-from sgprob.observations import Observations, RootInit, parse_observations, read_observations, simulate, write_observations
+from sgprob.observations import (
+    Observations,
+    RootInit,
+    parse_observations,
+    read_observations,
+    simulate,
+    write_observations,
+)
+from sgprob.results import image_fit, image_misfit
 
 JOINTS = ("root", "lhipjoint", "rhipjoint", "lfemur", "rfemur", "head")
 
@@ -268,6 +276,29 @@ def test_simulate_noise_and_dropout_statistics():
     assert np.all(np.isnan(noisy.uv[noisy.missing])) and np.all(noisy.confidence[noisy.missing] == 0)
     again, _ = simulate(motion, keypoints, camera="side", noise=3.0, dropout=0.2, rng=1, step=1)
     np.testing.assert_array_equal(again.uv, noisy.uv)
+
+
+def test_image_fit_of_the_truth_is_the_noise_and_flags_a_wrong_frame():
+    motion = small_walk(T=400)
+    keypoints = ["lfemur", "rfemur", "head", "lhipjoint"]
+    obs, truth = simulate(motion, keypoints, camera="side", noise=3.0, dropout=0.2, rng=1, step=1)
+    rms = image_fit(truth, obs)
+    # At the truth the mean squared 2D residual is 2σ².
+    assert np.sqrt(np.nanmean(rms ** 2)) == pytest.approx(np.sqrt(2) * 3.0, rel=0.05)
+    assert image_misfit(rms, 3.0).mean() < 0.01
+    # Frame 7 with every keypoint missing has no fit; frame 5 moved 0.3 m sideways is flagged.
+    obs.confidence[7] = 0.0
+    moved = copy.deepcopy(truth)
+    moved.joints3d[5, :, 0] += 0.3
+    rms = image_fit(moved, obs)
+    assert np.isnan(rms[7]) and not image_misfit(rms, 3.0)[7]
+    assert rms[5] > 20 and image_misfit(rms, 3.0)[5]
+    with pytest.raises(InputError, match="frames"):
+        image_fit(moved, obs.first_frames(10))
+    renamed = copy.deepcopy(truth)
+    renamed.joint_names = np.array(["hips" if n == "head" else n for n in renamed.joint_names])
+    with pytest.raises(InputError, match="head"):
+        image_fit(renamed, obs)
 
 
 def test_simulate_round_trips_through_files(tmp_path):

@@ -321,9 +321,14 @@ def test_cli_track_pf_end_to_end(tmp_path, capsys):
                  "--out", str(obs), "--truth", str(truth)]) == 0
     assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "pf",
                  "--particles", "200", "--seed", "3", "--quiet", "--out", str(out)]) == 0
-    capsys.readouterr()
+    summary = capsys.readouterr().out
     r = load_result(out)
     assert r.backend == "pf" and r.joints3d_q05 is not None and r.extras["ess"].shape == (r.n_frames,)
+    # The fit to the keypoints, in the file and in the summary line: a swing the prior knows fits to about the
+    # noise (3 px per coordinate, 4.2 px RMS at the truth).
+    rms = r.extras["reprojection_rms_px"]
+    assert rms.shape == (r.n_frames,) and float(r.extras["sigma_px"]) == 3.0
+    assert 1.0 < np.median(rms) < 8.0 and "keypoints fitted to" in summary and "frames above 8.5 px" in summary
     assert main(["evaluate", "--truth", str(truth), "--result", str(out)]) == 0
     assert "coverage_90" in capsys.readouterr().out
     moved = tmp_path / "moved.npz"
