@@ -11,7 +11,7 @@ tracked, with ``sgprob train`` / ``sgprob track``; the errors - and, for the bac
 the coverage of the true joint coordinates by ``[q05, q95]`` and the intervals' mean width - are computed
 here with numpy, not by ``sgprob evaluate``.
 
-Run (2 cores, about a minute with the MAP tracker; ``--backend mcmc`` about 20 minutes)::
+Run (2 cores, about a minute with the MAP tracker; ``--backend mcmc`` about 15 minutes)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_external.py --out external.json
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_external.py --backend mcmc --priors sgplvm,pca
