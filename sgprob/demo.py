@@ -74,11 +74,13 @@ def _golf_motion():
 
 def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: bool = False, rng=0) -> DemoReport:
     """Run the demo and write its report folder ``out``; return where the report is."""
+    import numpy as np
+
     from sgprob.models import save_model
     from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
     from sgprob.plots import plot_latent, plot_uncertainty
     from sgprob.render import render_video
-    from sgprob.results import evaluate
+    from sgprob.results import evaluate, image_misfit
     from sgprob.tracking import track
     from sgprob.training import train_prior
 
@@ -117,8 +119,11 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
                        particles=settings.particles, config=config)
         name = f"{backend}_{kind}"
         result.save(out / f"result_{name}.npz")
-        metrics[name] = evaluate(true, result) | {"seconds": time.perf_counter() - started,
-                                                   "frames_tracked": obs.n_frames}
+        rms = result.extras["reprojection_rms_px"]
+        metrics[name] = evaluate(true, result) | {
+            "seconds": time.perf_counter() - started, "frames_tracked": obs.n_frames,
+            "image_rms_px_median": float(np.nanmedian(rms)),
+            "image_misfit_frames": int(image_misfit(rms, float(result.extras["sigma_px"])).sum())}
         results[name] = result
 
     skeleton = priors["sgplvm"].skeleton
@@ -153,15 +158,16 @@ def _report_text(source: str, observations, settings: DemoSettings, metrics: dic
         + (" (quick mode: short chains, not converged)." if settings.mcmc_config is not None else "."),
         "",
         "| run | frames | MPJPE (mm) | root-relative (mm) | worst frame (mm) | 90% coverage | interval width (mm) "
-        "| s/frame |",
-        "|---|---|---|---|---|---|---|---|",
+        "| image fit (px, misfit frames) | s/frame |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in metrics.items():
         coverage = f"{m['coverage_90']:.2f}" if "coverage_90" in m else "–"
         width = f"{m['mean_interval_width_mm']:.0f}" if "mean_interval_width_mm" in m else "–"
         lines.append(
             f"| {name} | {m['frames_tracked']} | {m['mpjpe_mm']:.1f} | {m['root_relative_mpjpe_mm']:.1f} | {m['worst_frame_mpjpe_mm']:.1f} "
-            f"| {coverage} | {width} | {m['seconds'] / m['frames_tracked']:.3f} |"
+            f"| {coverage} | {width} | {m['image_rms_px_median']:.1f}, {m['image_misfit_frames']} "
+            f"| {m['seconds'] / m['frames_tracked']:.3f} |"
         )
     lines += [
         "",
@@ -171,7 +177,9 @@ def _report_text(source: str, observations, settings: DemoSettings, metrics: dic
         "",
         "![uncertainty](uncertainty.png)",
         "",
-        "The strip shows the MCMC posterior (faint samples); the video the MAP track of every frame.",
+        "The strip shows the MCMC posterior (faint samples); the video the MAP track of every frame. Image fit: the",
+        "median over frames of the keypoints' RMS residual from the point estimate, and the frames above twice what",
+        "the 3 px noise gives at the true pose (8.5 px), where the model could not fit the image.",
         "Video: [tracking.mp4](tracking.mp4). Metrics: [metrics.json](metrics.json).",
         "",
     ]

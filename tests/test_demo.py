@@ -31,6 +31,9 @@ def test_demo_without_data_uses_the_shipped_swing(tmp_path, capsys, monkeypatch)
         assert 0.0 <= metrics["runs"][name]["coverage_90"] <= 1.0
     # The learned prior beats the linear one on this swing as well.
     assert metrics["runs"]["map_sgplvm"]["mpjpe_mm"] < metrics["runs"]["map_pca"]["mpjpe_mm"]
+    # Its own swing, seen with 3 px noise: the track fits the keypoints to about the noise on most frames.
+    fit = metrics["runs"]["map_sgplvm"]
+    assert 0.5 < fit["image_rms_px_median"] < 6.0 and fit["image_misfit_frames"] < 0.25 * fit["frames_tracked"]
 
 
 @pytest.mark.slow
