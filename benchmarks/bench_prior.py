@@ -10,7 +10,10 @@ Reconstruction of a held-out pose y: ``y* = f(argmin_x L(x, y))`` (eq. 5; ``infe
 PCA baselines: orthogonal projection on the first q components, and PPCA through the same
 ``infer_latent``; nearest neighbour: the closest training pose. RMS over all pose entries,
 degrees. Interpolation (golf): ``f`` at the midpoint of consecutive training latents against the
-held-out frame halfway between the two training frames.
+held-out frame halfway between the two training frames. Short swing (golf): the held-out poses pulled 30 % of the
+way back to the address pose (frame 80), ``y_addr + 0.7 (y − y_addr)`` - the tracking benchmark's ``golf-short``
+(``bench_tracking.py``): affine combinations of two swing poses, which stay in PCA's affine subspace and leave the
+SGPLVM's curved one.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_prior.py [--repeats 3] [--quick]``.
 """
@@ -111,7 +114,8 @@ def main(argv=None):
     print(f"golf: train {g_train.shape}, test {g_test.shape}; "
           f"walk: train {w_train.shape}, test {w_test.shape}")
 
-    rows, interp_rows, time_rows = [], [], []
+    g_short = g_full[80] + 0.7 * (g_test - g_full[80])
+    rows, interp_rows, short_rows, time_rows = [], [], [], []
     for name, (tr, te) in sets.items():
         nn = rms_deg(nearest_neighbour(tr, te), te)
         for q in (2, 3):
@@ -126,6 +130,9 @@ def main(argv=None):
                               g_full[(g_idx[:-1] + g_idx[1:]) // 2])
                 interp_rows.append([str(q), f"{interpolation_error(sg, g_full, g_idx):.2f}",
                                     f"{lin:.2f}"])
+                short_rows.append([str(q), f"{rms_deg(reconstruct(sg, g_short), g_short):.2f}",
+                                   f"{rms_deg(pca_projection(tr, g_short, q), g_short):.2f}",
+                                   f"{rms_deg(reconstruct(pp, g_short), g_short):.2f}"])
             times = [fit(SGPLVM, tr, q)[1] for _ in range(args.repeats)]
             time_rows.append([name, str(q), str(len(tr)), f"{np.median(times):.2f}",
                               f"{min(times):.2f}"])
@@ -134,6 +141,8 @@ def main(argv=None):
            "ℓ / latent step"], rows)
     table("Golf: latent midpoint interpolation vs in-between held-out frames, RMS degrees",
           ["q", "SGPLVM f(midpoint)", "linear pose interpolation"], interp_rows)
+    table("Golf short swing (held-out poses pulled 30 % toward the address pose), reconstruction RMS degrees",
+          ["q", "SGPLVM", "PCA proj.", "PPCA argmin L"], short_rows)
     table(f"SGPLVM training time, seconds (median of {args.repeats})",
           ["data", "q", "N", "median", "min"], time_rows)
     if args.quick:
