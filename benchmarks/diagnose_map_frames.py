@@ -30,9 +30,9 @@ from sgprob.observations import simulate
 from sgprob.tracking import backend_config
 
 
-def _dynamics_parts(dynamics, theta, sl) -> tuple[float, float, float]:
-    z = (np.r_[theta[sl["G"]], theta[sl["y"]]] - dynamics.mean) / dynamics.sigma
-    return tuple(float(-0.5 * np.sum(z[part] ** 2)) for part in (slice(0, 3), slice(3, 6), slice(6, None)))
+def _dynamics_parts(dynamics, theta) -> tuple[float, float, float]:
+    values = dynamics.channel_logp(theta)
+    return tuple(float(np.sum(values[part])) for part in (slice(0, 3), slice(3, 6), slice(6, None)))
 
 
 def main(argv=None) -> int:
@@ -87,8 +87,8 @@ def main(argv=None) -> int:
         print(f"{t} | {state.estimate.log_posterior:.1f}, {error_mm(state.estimate.theta, t):.0f} | "
               f"{sum(terms):.1f} ({', '.join(f'{v:.1f}' for v in terms)}) | "
               f"{searched_logp:.1f}, {error_mm(searched, t):.0f} | "
-              f"{', '.join(f'{v:.0f}' for v in _dynamics_parts(posterior.components[-1], theta, sl))}; "
-              f"{', '.join(f'{v:.0f}' for v in _dynamics_parts(true_history.components[-1], theta, sl))} | "
+              f"{', '.join(f'{v:.0f}' for v in _dynamics_parts(posterior.components[-1], theta))}; "
+              f"{', '.join(f'{v:.0f}' for v in _dynamics_parts(true_history.components[-1], theta))} | "
               f"root rotation error {np.round(state.estimate.theta[sl['G']][3:] - G_true[t][3:], 2).tolist()} rad")
     return 0
 

@@ -759,6 +759,11 @@ class SecondOrderDynamics:
     drift of metres; κ < 1 lets such a velocity decay - toward zero, or toward ``drift`` ((6,) per frame, for
     G: the :class:`RootDrift` of the exemplar), ``θ_{t−1} + κ (θ_{t−1} − θ_{t−2}) + (1 − κ) drift``.
 
+    ``rotation_df = ν`` (opt-in; None: Gaussian) makes the noise of the root's three rotation channels a
+    Student-t with ν degrees of freedom and scale σ, ``−(ν+1)/2 · log(1 + z²/ν)`` per channel: a turn of the
+    body faster than the prediction costs logarithmically instead of quadratically, so a track that lags a
+    fast turn can catch up (docs/tracking.md, "Heavy-tailed root rotation").
+
     Parameters
     ----------
     prev1, prev2:
@@ -770,7 +775,7 @@ class SecondOrderDynamics:
     """
 
     def __init__(self, prev1, prev2, sigma_G, sigma_y, params: ParameterLayout, damping_G=1.0,
-                 damping_y: float = 1.0, drift=None):
+                 damping_y: float = 1.0, drift=None, rotation_df: float | None = None):
         sl_G, sl_y, _ = _blocks(params)
         self.params = params
         self.dim = params.size
@@ -801,32 +806,64 @@ class SecondOrderDynamics:
             if drift.shape != (6,) or not np.all(np.isfinite(drift)):
                 raise InputError(f"drift must be 6 finite numbers (the root channels' change per frame), got {drift!r}")
             self.mean_theta[sl_G] += (1.0 - kappa[:6]) * drift
+        if rotation_df is not None and not (np.isfinite(rotation_df) and rotation_df > 0):
+            raise InputError(f"rotation_df must be positive (or None for Gaussian dynamics), got {rotation_df!r}")
+        self.rotation_df = None if rotation_df is None else float(rotation_df)
 
     @property
     def mean(self) -> np.ndarray:
         """``(6+D,)`` the constant-velocity prediction of ``[G, y]``."""
         return self.mean_theta[self._gy]
 
+    def _value_and_weights(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``logp`` (…,) of standardised residuals ``z (…, 6+D)`` and, with ``rotation_df``, the root rotation's
+        weights ``−d logp / d(z²/2)`` (…, 3) (1 for the Gaussian channels, which ``None`` stands for)."""
+        values, weights = self._channel_values(z)
+        return np.sum(values, axis=-1), weights
+
+    def _channel_values(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        values = -0.5 * z ** 2
+        if self.rotation_df is None:
+            return values, None
+        nu, rot = self.rotation_df, z[..., 3:6]
+        values[..., 3:6] = -0.5 * (nu + 1) * np.log1p(rot ** 2 / nu)
+        return values, (nu + 1) / (nu + rot ** 2)
+
+    def channel_logp(self, theta) -> np.ndarray:
+        """``(6+D,)`` the log density of each channel of ``[G, y]`` at θ (they sum to :meth:`logp`): which part of
+        the motion the dynamics penalise (``benchmarks/diagnose_map_frames.py``)."""
+        z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
+        return self._channel_values(z)[0]
+
     def logp(self, theta) -> float:
         z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
-        return -0.5 * float(z @ z)
+        return float(self._value_and_weights(z)[0])
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        value, grad, _ = self._value_grad_weights(theta)
+        return value, grad
+
+    def _value_grad_weights(self, theta):
         z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
+        value, rotation_weights = self._value_and_weights(z)
+        weights = np.ones(len(z))
+        if rotation_weights is not None:
+            weights[3:6] = rotation_weights
         grad = np.zeros(self.dim)
-        grad[self._gy] = -z / self.sigma
-        return -0.5 * float(z @ z), grad
+        grad[self._gy] = -weights * z / self.sigma
+        return float(value), grad, weights
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
-        """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact."""
-        value, grad = self.logp_and_grad(theta)
+        """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact for the Gaussian
+        channels; on the Student-t ones it is the reweighted ``diag(w/σ²)`` (positive, as in the image term)."""
+        value, grad, weights = self._value_grad_weights(theta)
         curvature = np.zeros((self.dim, self.dim))
-        curvature[self._gy, self._gy] = self._precision
+        curvature[self._gy, self._gy] = self._precision * weights
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
         z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma
-        return -0.5 * np.sum(z ** 2, axis=1)
+        return self._value_and_weights(z)[0]
 
 
 class GaussianPrediction:

@@ -242,6 +242,44 @@ def test_dynamics_value_gradient_mean():
         SecondOrderDynamics(prev1, prev2, np.ones(5), 0.1, params)
 
 
+def test_heavy_tailed_root_rotation_dynamics():
+    params = frame_layout(4, 2)
+    rng = np.random.default_rng(5)
+    prev2, prev1 = rng.standard_normal((2, params.size))
+    sG = np.linspace(0.01, 0.06, 6)
+    gauss = SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=0.5)
+    robust = SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=0.5, rotation_df=4.0)
+    np.testing.assert_array_equal(robust.mean, gauss.mean)
+    thetas = gauss.mean_theta + 0.05 * rng.standard_normal((6, params.size))
+    for theta in thetas[:3]:
+        assert check_gradient(robust, theta) < 1e-6
+    assert check_batch_consistency(robust, thetas) < 1e-10
+    # At the prediction both are 0; a yaw 10 σ faster than predicted costs (ν+1)/2 · log(1 + 100/ν) = 8.1
+    # nats instead of 50, and the translation, pose and latent channels are unchanged.
+    jump = gauss.mean_theta.copy()
+    jump[5] += 10 * sG[5]
+    assert robust.logp(gauss.mean_theta) == 0.0 and gauss.logp(jump) == pytest.approx(-50.0)
+    assert robust.logp(jump) == pytest.approx(-2.5 * np.log1p(100 / 4))
+    other = gauss.mean_theta.copy()
+    other[[0, 7]] += 0.3
+    assert robust.logp(other) == pytest.approx(gauss.logp(other), rel=1e-12)
+    np.testing.assert_allclose(robust.channel_logp(jump)[[3, 4, 5]], [0.0, 0.0, -2.5 * np.log1p(100 / 4)])
+    assert robust.channel_logp(other).sum() == pytest.approx(robust.logp(other))
+    # The curvature is the Gaussian's, reweighted by (ν+1)/(ν+z²) on the three rotation channels only: 5/4 at
+    # the prediction (z = 0, channels 3 and 4), 5/104 at z = 10 (channel 5).
+    _, _, curv_g = gauss.logp_grad_and_curvature(jump)
+    _, _, curv_t = robust.logp_grad_and_curvature(jump)
+    weight = np.ones(params.size)
+    weight[3:6] = 5.0 / 4.0, 5.0 / 4.0, 5.0 / (4.0 + 100.0)
+    np.testing.assert_allclose(np.diag(curv_t), np.diag(curv_g) * weight)
+    # Many degrees of freedom approach the Gaussian.
+    assert SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=0.5, rotation_df=1e9).logp(jump) == \
+        pytest.approx(-50.0, rel=1e-6)
+    for bad in (0.0, -2.0, np.inf):
+        with pytest.raises(InputError, match="rotation_df"):
+            SecondOrderDynamics(prev1, prev2, sG, 0.1, params, rotation_df=bad)
+
+
 def test_dynamics_velocity_decays_toward_the_drift():
     params = frame_layout(4, 2)
     rng = np.random.default_rng(3)

@@ -253,6 +253,20 @@ def test_root_damping_per_translation_and_rotation(walk, walk_obs):
         map_backend.init(bundle, obs, config=replace(FAST, damping_G=(0.5, 1.0, 1.0)))
 
 
+def test_heavy_tailed_rotation_reaches_the_frame_posterior(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    model = map_backend.init(bundle, obs, config=replace(FAST, rotation_df=4.0)).model
+    rng = np.random.default_rng(0)
+    prev2, prev1 = rng.standard_normal((2, model.params.size))
+    dynamics = map_backend.frame_posterior(model, obs.uv[2], obs.confidence[2], history=(prev2, prev1)).components[-1]
+    assert dynamics.rotation_df == 4.0
+    result = map_backend.track(bundle, obs.first_frames(6), config=replace(FAST, rotation_df=4.0))
+    assert np.all(np.isfinite(result.joints3d))
+    with pytest.raises(InputError, match="rotation_df"):
+        replace(FAST, rotation_df=0.0)
+
+
 def test_laplace_history(walk, walk_obs):
     """history="laplace": frame 0 (no dynamics) is the same as with the MAP history, later frames are
     conditioned on the propagated Gaussian (a different track, still far better than no prior; which

@@ -78,6 +78,10 @@ class MapConfig:
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
     damping_G, damping_y: velocity damping κ of the dynamics (:class:`SecondOrderDynamics`; 1 = paper).
         ``damping_G`` is one value for the six root channels or a pair ``(translation, rotation)``.
+    rotation_df: opt-in (None: Gaussian): Student-t noise with these degrees of freedom on the root rotation's
+        dynamics (:class:`SecondOrderDynamics`), so that a fast turn the track lags costs less than the image
+        misfit of not following it (docs/tracking.md, "Heavy-tailed root rotation"). The MCMC backend's MAP
+        history samples it too; its Gaussian history and the particle filter keep Gaussian dynamics.
     exemplar_drift: the damped root velocity decays toward the exemplar's mean root velocity in the root's
         frame (:class:`~sgprob.densities.RootDrift`, from the bundle's ``meta['training_root']``,
         ``meta['frames']`` and ``meta['fps']``, which ``sgprob train`` writes) instead of toward zero;
@@ -115,6 +119,7 @@ class MapConfig:
     first_frame_sigma_scale: float = 3.0
     damping_G: float | tuple[float, float] = 0.5
     damping_y: float = 1.0
+    rotation_df: float | None = None
     exemplar_drift: bool | str = True
     n_neighbours: int = 35
     n_starts: int = 4
@@ -133,6 +138,8 @@ class MapConfig:
             raise InputError(f"history must be 'map' or 'laplace', got {self.history!r}")
         if self.exemplar_drift not in (True, False, "phase"):
             raise InputError(f"exemplar_drift must be true, false or 'phase', got {self.exemplar_drift!r}")
+        if self.rotation_df is not None and not (np.isfinite(self.rotation_df) and self.rotation_df > 0):
+            raise InputError(f"rotation_df must be positive or null, got {self.rotation_df!r}")
 
 
 @dataclass
@@ -322,7 +329,7 @@ def frame_posterior(model: MapModel, uv, confidence, history=(), variance_weight
         # A velocity (two previous frames) decays toward the drift; frame 1 predicts no motion.
         drift = _drift_step(model, history[-1], history[-2]) if len(history) >= 2 else None
         components.append(SecondOrderDynamics(history[-1], prev2, sigma_G, sigma_y, model.params, model.damping_G,
-                                              cfg.damping_y, drift))
+                                              cfg.damping_y, drift, cfg.rotation_df))
     components.extend(extra_components)
     return FramePosterior(components)
 
