@@ -815,13 +815,9 @@ class SecondOrderDynamics:
         """``(6+D,)`` the constant-velocity prediction of ``[G, y]``."""
         return self.mean_theta[self._gy]
 
-    def _value_and_weights(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """``logp`` (…,) of standardised residuals ``z (…, 6+D)`` and, with ``rotation_df``, the root rotation's
-        weights ``−d logp / d(z²/2)`` (…, 3) (1 for the Gaussian channels, which ``None`` stands for)."""
-        values, weights = self._channel_values(z)
-        return np.sum(values, axis=-1), weights
-
     def _channel_values(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per-channel ``logp`` (…, 6+D) of standardised residuals ``z (…, 6+D)`` and, with ``rotation_df``, the
+        root rotation's weights ``−d logp / d(z²/2)`` (…, 3) (1 for the Gaussian channels, which ``None`` stands for)."""
         values = -0.5 * z ** 2
         if self.rotation_df is None:
             return values, None
@@ -836,8 +832,7 @@ class SecondOrderDynamics:
         return self._channel_values(z)[0]
 
     def logp(self, theta) -> float:
-        z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
-        return float(self._value_and_weights(z)[0])
+        return float(np.sum(self.channel_logp(theta)))
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
         value, grad, _ = self._value_grad_weights(theta)
@@ -845,13 +840,13 @@ class SecondOrderDynamics:
 
     def _value_grad_weights(self, theta):
         z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
-        value, rotation_weights = self._value_and_weights(z)
+        values, rotation_weights = self._channel_values(z)
         weights = np.ones(len(z))
         if rotation_weights is not None:
             weights[3:6] = rotation_weights
         grad = np.zeros(self.dim)
         grad[self._gy] = -weights * z / self.sigma
-        return float(value), grad, weights
+        return float(np.sum(values)), grad, weights
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
         """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact for the Gaussian
@@ -863,7 +858,7 @@ class SecondOrderDynamics:
 
     def logp_batch(self, thetas) -> np.ndarray:
         z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma
-        return self._value_and_weights(z)[0]
+        return np.sum(self._channel_values(z)[0], axis=1)
 
 
 class GaussianPrediction:
