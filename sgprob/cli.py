@@ -217,7 +217,12 @@ def cmd_diagnose(args: argparse.Namespace) -> str:
     from sgprob.diagnostics import diagnose
 
     summary = diagnose(args.result, args.out, truth=args.truth)
-    return f"diagnostics for {args.result} -> {args.out} ({len(summary.get('files', []))} files)"
+    text = f"diagnostics for {args.result} -> {args.out} ({len(summary.get('files', []))} files)"
+    if "image_misfit" in summary:
+        misfit = summary["image_misfit"]
+        text += (f"; {len(misfit['frames'])} of {summary['frames']} frames fit the keypoints worse than "
+                 f"{misfit['threshold_px']:.1f} px RMS")
+    return text
 
 
 def cmd_import(args: argparse.Namespace) -> str:

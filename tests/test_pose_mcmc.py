@@ -577,6 +577,10 @@ def test_cli_history_option(tmp_path, capsys):
     assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "mcmc",
                  "--history", "gaussian", "--quiet", "--out", str(out)]) == 0
     assert load_result(out).n_frames == 3
+    capsys.readouterr()
+    assert main(["diagnose", "--result", str(out), "--out", str(tmp_path / "diag"), "--quiet"]) == 0
+    assert "of 3 frames fit the keypoints worse than 8.5 px RMS" in capsys.readouterr().out
+    assert (tmp_path / "diag" / "image_fit.png").exists()
     assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "gaussian",
                  "--out", str(out)]) == 2
     assert "does not apply to --backend map" in capsys.readouterr().err
