@@ -815,24 +815,37 @@ class SecondOrderDynamics:
         """``(6+D,)`` the constant-velocity prediction of ``[G, y]``."""
         return self.mean_theta[self._gy]
 
-    def _channel_values(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Per-channel ``logp`` (…, 6+D) of standardised residuals ``z (…, 6+D)`` and, with ``rotation_df``, the
-        root rotation's weights ``−d logp / d(z²/2)`` (…, 3) (1 for the Gaussian channels, which ``None`` stands for)."""
-        values = -0.5 * z ** 2
+    def _rotation_logp(self, rot: np.ndarray) -> np.ndarray:
+        """The Student-t log density of standardised rotation residuals (elementwise)."""
+        return -0.5 * (self.rotation_df + 1) * np.log1p(rot ** 2 / self.rotation_df)
+
+    def _value(self, z: np.ndarray):
+        """``logp`` of standardised residuals ``z (6+D,)`` (a float) or ``(B, 6+D)`` (``(B,)``). The Gaussian sum
+        is the paper's; the Student-t channels replace their ``−z²/2``."""
+        value = -0.5 * (float(z @ z) if z.ndim == 1 else np.sum(z ** 2, axis=1))
         if self.rotation_df is None:
-            return values, None
-        nu, rot = self.rotation_df, z[..., 3:6]
-        values[..., 3:6] = -0.5 * (nu + 1) * np.log1p(rot ** 2 / nu)
-        return values, (nu + 1) / (nu + rot ** 2)
+            return value
+        rot = z[..., 3:6]
+        return value + np.sum(0.5 * rot ** 2 + self._rotation_logp(rot), axis=-1)
+
+    def _weights(self, z: np.ndarray) -> np.ndarray:
+        """``−d logp / d(z²/2)`` per channel ``(6+D,)``: 1, and ``(ν+1)/(ν+z²)`` on the Student-t channels."""
+        weights = np.ones(len(z))
+        if self.rotation_df is not None:
+            weights[3:6] = (self.rotation_df + 1) / (self.rotation_df + z[3:6] ** 2)
+        return weights
 
     def channel_logp(self, theta) -> np.ndarray:
         """``(6+D,)`` the log density of each channel of ``[G, y]`` at θ (they sum to :meth:`logp`): which part of
         the motion the dynamics penalise (``benchmarks/diagnose_map_frames.py``)."""
         z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
-        return self._channel_values(z)[0]
+        values = -0.5 * z ** 2
+        if self.rotation_df is not None:
+            values[3:6] = self._rotation_logp(z[3:6])
+        return values
 
     def logp(self, theta) -> float:
-        return float(np.sum(self.channel_logp(theta)))
+        return float(self._value((_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma))
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
         value, grad, _ = self._value_grad_weights(theta)
@@ -840,13 +853,10 @@ class SecondOrderDynamics:
 
     def _value_grad_weights(self, theta):
         z = (_as_theta(theta, self.dim)[self._gy] - self.mean) / self.sigma
-        values, rotation_weights = self._channel_values(z)
-        weights = np.ones(len(z))
-        if rotation_weights is not None:
-            weights[3:6] = rotation_weights
+        weights = self._weights(z)
         grad = np.zeros(self.dim)
         grad[self._gy] = -weights * z / self.sigma
-        return float(np.sum(values)), grad, weights
+        return float(self._value(z)), grad, weights
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
         """``(logp, grad (dim,), curvature (dim, dim))``; the curvature ``diag(1/σ²)`` is exact for the Gaussian
@@ -857,8 +867,7 @@ class SecondOrderDynamics:
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
-        z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma
-        return np.sum(self._channel_values(z)[0], axis=1)
+        return self._value((_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma)
 
 
 class GaussianPrediction:
