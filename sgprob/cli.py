@@ -156,12 +156,12 @@ def cmd_track(args: argparse.Namespace) -> str:
 
 
 def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:
-    from sgprob.results import MISFIT_FACTOR, image_misfit
+    from sgprob.results import image_misfit, misfit_threshold
 
     misfit = image_misfit(rms_px, sigma_px)
     text = (f"keypoints fitted to {np.nanmedian(rms_px):.1f} px RMS (median; {np.sqrt(2) * sigma_px:.1f} expected), "
             if np.any(np.isfinite(rms_px)) else "no keypoint visible, ")
-    text += f"{int(misfit.sum())} of {len(rms_px)} frames above {MISFIT_FACTOR * np.sqrt(2) * sigma_px:.1f} px"
+    text += f"{int(misfit.sum())} of {len(rms_px)} frames above {misfit_threshold(sigma_px):.1f} px"
     if misfit.mean() > 0.25:
         text += " - the motion, skeleton or keypoints may not match the model (docs/uncertainty.md, 'Image fit')"
     return text

@@ -822,6 +822,8 @@ class SecondOrderDynamics:
     def _value(self, z: np.ndarray):
         """``logp`` of standardised residuals ``z (6+D,)`` (a float) or ``(B, 6+D)`` (``(B,)``). The Gaussian sum
         is the paper's; the Student-t channels replace their ``−z²/2``."""
+        # Not the sum of channel_logp: summed in this order the Gaussian default keeps its exact arithmetic, and
+        # with it the tracks and chains the documents record (a different order moved them at round-off).
         value = -0.5 * (float(z @ z) if z.ndim == 1 else np.sum(z ** 2, axis=1))
         if self.rotation_df is None:
             return value

@@ -40,7 +40,7 @@ import numpy as np
 
 from sgprob.errors import InputError, SgprobError
 from sgprob.plots import plot_uncertainty, result_arrays
-from sgprob.results import MISFIT_FACTOR, image_misfit
+from sgprob.results import image_misfit, misfit_threshold
 
 __all__ = ["diagnose", "main"]
 
@@ -321,7 +321,7 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
 def _image_fit_panel(rms: np.ndarray, sigma_px: float, summary: dict, out: Path, files: list[str]) -> None:
     """The fit of the point estimate to the keypoints, frame by frame (:func:`sgprob.results.image_fit`), against
     what the likelihood's noise gives at the true pose and the misfit threshold."""
-    threshold = MISFIT_FACTOR * np.sqrt(2.0) * sigma_px
+    threshold = misfit_threshold(sigma_px)
     misfit = image_misfit(rms, sigma_px)
     summary["reprojection_rms_px"] = _stats(rms)
     summary["image_misfit"] = {"threshold_px": threshold, "frames": np.flatnonzero(misfit).tolist(),

@@ -24,7 +24,7 @@ import numpy as np
 from .errors import FormatError, InputError
 
 __all__ = ["MISFIT_FACTOR", "RESULT_FORMAT", "TrackingResult", "evaluate", "image_fit", "image_misfit",
-           "load_result"]
+           "load_result", "misfit_threshold"]
 
 RESULT_FORMAT = "sgprob-result/1"
 # A frame's keypoints are "misfit" when their RMS residual exceeds this many times √2 σ_e, the RMS that the
@@ -309,13 +309,18 @@ def image_fit(result: TrackingResult, observations) -> np.ndarray:
     finite = np.all(np.isfinite(points), axis=-1)
     projected = observations.camera.project(np.where(finite[..., None], points, 0.0))
     sq = np.sum((projected - observations.uv) ** 2, axis=-1)
-    visible = (observations.confidence > 0) & np.isfinite(sq)
+    visible = ~observations.missing & np.isfinite(sq)
     counts = visible.sum(axis=1)
     rms = np.sqrt(np.where(visible, sq, 0.0).sum(axis=1) / np.maximum(counts, 1))
     return np.where((counts > 0) & np.all(finite | ~visible, axis=1), rms, np.nan)
 
 
+def misfit_threshold(sigma_px: float) -> float:
+    """The :func:`image_fit` (px) above which a frame is a misfit: ``MISFIT_FACTOR · √2 · sigma_px``."""
+    return MISFIT_FACTOR * np.sqrt(2.0) * float(sigma_px)
+
+
 def image_misfit(rms_px, sigma_px: float) -> np.ndarray:
-    """``(T,)`` bool: frames whose :func:`image_fit` exceeds ``MISFIT_FACTOR · √2 · sigma_px`` (NaN: False)."""
+    """``(T,)`` bool: frames whose :func:`image_fit` exceeds :func:`misfit_threshold` (NaN: False)."""
     rms_px = np.asarray(rms_px, dtype=float)
-    return np.nan_to_num(rms_px, nan=0.0) > MISFIT_FACTOR * np.sqrt(2.0) * float(sigma_px)
+    return np.nan_to_num(rms_px, nan=0.0) > misfit_threshold(sigma_px)
