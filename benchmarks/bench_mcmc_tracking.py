@@ -5,7 +5,7 @@ Parts (``--parts``, comma-separated):
 - ``cost``: for both histories (``McmcConfig.history``), golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
   from frames 82:402 (every 4th, 30 fps) with the paper's golf keypoints (``PAPER_KEYPOINTS["golf"]``: knees,
   ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + mixture proposal +
-  emcee run), steps, max τ, min ESS, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
+  emcee run), steps, max τ, min ESS (τ-based, bulk and tail), R̂, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
   of every joint coordinate and their mean width.
 - ``jobs``: the same sequence (first ``--frames`` frames, ``history="map"``, whose frames are independent)
   with n_jobs=1 and n_jobs=2: wall time of the sampling stage and the speed-up; the results must be identical.
@@ -94,12 +94,23 @@ def summarise(result, truth) -> dict:
         "map_s_per_frame": float(np.mean(ex["map_runtime_s"])),
         "sampling_s_per_frame": {"mean": float(sampling.mean()), "median": float(np.median(sampling)),
                                  "max": float(sampling.max())},
-        # The target, frame by frame: >= 200 effective samples in <= 2 s.
-        "frames_meeting_target": int(np.sum((sampling <= 2.0) & (ex["ess"] >= 200))),
+        # The target, frame by frame: >= 200 effective samples in <= 2 s. The samples counted by the
+        # bulk ESS, which compares the walkers (the τ-based "ess" is optimistic on chains shorter than 50 τ);
+        # "_tau_ess" is the count of the earlier docs rows, "_tail" also asks it of the tail ESS.
+        "frames_meeting_target": int(np.sum((sampling <= 2.0) & (ex["ess_bulk"] >= 200))),
+        "frames_meeting_target_tau_ess": int(np.sum((sampling <= 2.0) & (ex["ess"] >= 200))),
+        "frames_meeting_target_tail": int(np.sum((sampling <= 2.0) & (ex["ess_bulk"] >= 200)
+                                                 & (ex["ess_tail"] >= 200))),
         "steps": {"median": float(np.median(ex["n_steps"])), "max": int(ex["n_steps"].max())},
         "converged_fraction": float(np.mean(ex["converged"])),
         "autocorr_time_max": {"median": float(np.median(ex["autocorr_time"])), "max": float(ex["autocorr_time"].max())},
         "ess_min": {"median": float(np.median(ex["ess"])), "min": float(ex["ess"].min())},
+        "ess_bulk_min": {"median": float(np.median(ex["ess_bulk"])), "min": float(ex["ess_bulk"].min())},
+        "ess_tail_min": {"median": float(np.median(ex["ess_tail"])), "min": float(ex["ess_tail"].min())},
+        "rhat_max": {"median": float(np.median(ex["rhat"])), "max": float(ex["rhat"].max()),
+                     "frames_above_1.1": int(np.sum(ex["rhat"] > 1.1))},
+        "ess_bulk_of_converged_frames_min": float(ex["ess_bulk"][ex["converged"]].min()) if ex["converged"].any()
+        else None,
         "acceptance": {"median": float(np.median(ex["acceptance"])), "min": float(ex["acceptance"].min())},
     }
 

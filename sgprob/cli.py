@@ -152,7 +152,14 @@ def cmd_track(args: argparse.Namespace) -> str:
         f"tracked {len(result.joints3d)} frames with {args.backend} "
         f"({result.prior} prior, {per_frame * 1e3:.1f} ms/frame) -> {args.out}; "
         + _image_fit_summary(result.extras["reprojection_rms_px"], float(result.extras["sigma_px"]))
+        + (_mixing_summary(result.extras["rhat"], result.extras["ess_bulk"]) if "rhat" in result.extras else "")
     )
+
+
+def _mixing_summary(rhat: np.ndarray, ess_bulk: np.ndarray) -> str:
+    """The MCMC frames whose walkers disagree (R̂ > 1.1) or give fewer than 200 effective samples."""
+    return (f"; sampler: R̂ > 1.1 on {int(np.sum(rhat > 1.1))} of {len(rhat)} frames, bulk ESS < 200 on "
+            f"{int(np.sum(ess_bulk < 200))} (min {np.nanmin(ess_bulk):.0f})" if len(rhat) else "")
 
 
 def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:

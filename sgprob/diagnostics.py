@@ -14,6 +14,7 @@ sampling backends write and makes a figure for each that is present; what is mis
 | ``samples3d`` | (T, S, J, 3) or (T, C, S, J, 3) | corner plot of joints; quantiles if the result has none |
 | ``chains`` | (T, S) or (S,) int chain labels, or () the number of equal chain-major blocks | splitting S into chains |
 | ``ess`` | (T,) or (T, n) | per-frame effective sample size |
+| ``ess_bulk``, ``ess_tail``, ``rhat`` | (T,) or (T, n) | per-frame bulk / tail ESS and rank-normalised split R̂ (walkers compared) |
 | ``acceptance`` | (T,) or (T, W) | per-frame acceptance fraction |
 | ``autocorr_time`` | (T,) or (T, n) | per-frame integrated autocorrelation time |
 | ``joints3d_q05``/``q95`` | (T, J, 3) | interval widths; coverage of the truth |
@@ -155,7 +156,7 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
 
     # ---- per-frame sampler statistics
     stats = {}
-    for key in ("ess", "acceptance", "autocorr_time"):
+    for key in ("ess", "ess_bulk", "ess_tail", "rhat", "acceptance", "autocorr_time"):
         if key in res:
             stats[key] = _per_frame(res[key], T, key)
             summary[key] = _stats(stats[key])
@@ -205,8 +206,7 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
     if lat is not None or s3d is not None:
         import arviz as az  # slow to import (seconds); only needed for samples
 
-    ess_pf = stats.get("ess")
-    sel = _choose_frames(T, frames, ess_pf, max_frames)
+    sel = _choose_frames(T, frames, stats.get("ess_bulk", stats.get("ess")), max_frames)
     summary["selected_frames"] = sel
 
     if lat is not None and lat.shape[2] >= 4:

@@ -44,6 +44,8 @@ def files(tmp_path_factory):
         joint_names=NAMES, joints3d=s3d.mean(1), root=np.zeros((T, 6)), backend="mcmc", prior="sgplvm",
         joints3d_q05=q05, joints3d_q95=q95,
         extras=dict(samples_latent=lat, samples3d=s3d, ess=rng.uniform(50, 200, (T, Q)),
+                    ess_bulk=np.array([300.0, 250, 20, 400, 350]), ess_tail=rng.uniform(50, 200, T),
+                    rhat=np.array([1.01, 1.02, 1.4, 1.0, 1.01]),
                     acceptance=rng.uniform(0.2, 0.5, T), autocorr_time=rng.uniform(5, 20, T), chains=np.int64(3),
                     reprojection_rms_px=np.array([3.5, 4.0, 12.0, np.nan, 4.4]), sigma_px=np.float64(3.0)))
     full.save(d / "full.npz")
@@ -68,6 +70,7 @@ def test_full_result_writes_every_figure(files, tmp_path):
     assert summary["coverage_90"] == pytest.approx(0.5)
     assert summary["per_joint_coverage_90"] == {"root": 1.0, "lfemur": 1.0, "ltibia": 0.0, "head": 0.0}
     assert summary["chains"] == 3 and summary["selected_frames"] == [1, 3]
+    assert summary["rhat"]["max"] == pytest.approx(1.4) and summary["ess_bulk"]["min"] == 20
     assert set(summary["arviz"]) == {"x_t1", "x_t3"}
     # AR(1) draws with rho = 0.8 have an ESS well below the number of draws.
     assert all(e < 0.6 * S for e in summary["arviz"]["x_t1"]["ess_bulk"])
@@ -83,7 +86,8 @@ def test_full_result_writes_every_figure(files, tmp_path):
 def test_result_without_samples_degrades_gracefully(files, tmp_path):
     summary = diagnose(files / "map.npz", tmp_path / "d", truth=files / "truth.npz")
     assert sorted(summary["files"]) == ["summary.json", "uncertainty.png"]
-    for key in ("samples_latent", "samples3d", "ess", "acceptance", "autocorr_time", "joints3d_q05/joints3d_q95"):
+    for key in ("samples_latent", "samples3d", "ess", "ess_bulk", "ess_tail", "rhat", "acceptance", "autocorr_time",
+                "joints3d_q05/joints3d_q95"):
         assert key in summary["missing"]
     assert "coverage_90" not in summary and summary["mpjpe_mm"] > 0
 
@@ -156,3 +160,8 @@ def test_runs_as_a_module(files, tmp_path):
                           env={**os.environ, "PYTHONPATH": str(root)}, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "m" / "summary.json").is_file()
+
+
+def test_the_worst_mixing_frame_by_bulk_ess_is_among_those_plotted(files, tmp_path):
+    summary = diagnose(files / "full.npz", tmp_path / "d", max_frames=1)
+    assert 2 in summary["selected_frames"]     # the frame whose walkers disagree (bulk ESS 20, R̂ 1.4)

@@ -137,7 +137,8 @@ def test_a_run_short_of_min_ess_at_max_steps_goes_on_until_it_has_it():
     plain = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow)
     assert plain.n_steps == 1000 and plain.ess.min() < 200
     extended = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow, min_ess=200, max_extra_steps=20_000)
-    assert 1000 < extended.n_steps <= 21_000 and extended.ess.min() >= 200 and not extended.converged
+    assert 1000 < extended.n_steps <= 21_000 and not extended.converged
+    assert extended.ess.min() >= 200 and extended.ess_bulk.min() >= 200
     capped = mcmc.run(st, target, min_steps=1000, max_steps=1000, moves=slow, min_ess=200, max_extra_steps=300)
     assert capped.n_steps == 1300 and capped.ess.min() < 200
     with pytest.raises(InputError):
@@ -332,3 +333,39 @@ def test_sampling_in_reparametrized_coordinates_recovers_the_target():
     assert abs(theta.mean() - 3.0) < 4 * np.sqrt(3.0 / ess)
     # Sample variance of Gamma(3) (excess kurtosis 2): s.e. 2σ²/sqrt(n); second moments mix slower, n = ESS / 2.
     assert abs(theta.var() - 3.0) < 5 * 2 * 3.0 / np.sqrt(ess / 2)
+
+
+class _TwoModes:
+    """Equal mixture of N(−m, I) and N(m, I) with m = (6, 0, 0): modes no local move crosses."""
+
+    dim = 3
+
+    def logp_batch(self, th):
+        th = np.asarray(th, float)
+        m = np.array([6.0, 0.0, 0.0])
+        return np.logaddexp(-0.5 * np.sum((th - m) ** 2, axis=1), -0.5 * np.sum((th + m) ** 2, axis=1))
+
+    def logp(self, th):
+        return float(self.logp_batch(np.asarray(th)[None])[0])
+
+
+def test_rhat_and_bulk_ess_report_walkers_stuck_in_different_modes(gauss6_result):
+    """Walkers split between two modes: each mixes within its own, so the τ-based ESS looks healthy; the
+    comparison between walkers (R̂, bulk ESS) does not."""
+    _, good = gauss6_result
+    assert good.converged and np.all(good.rhat < 1.05) and np.all(good.ess_bulk > 100)
+    assert good.rhat.shape == good.ess_bulk.shape == good.ess_tail.shape == (6,)
+    target = _TwoModes()
+    coords = np.random.default_rng(2).standard_normal((16, 3)) + np.repeat([[-6.0, 0, 0], [6.0, 0, 0]], 8, axis=0)
+    res = mcmc.run(mcmc.init_at(target, coords, rng=3), target, min_steps=500, max_steps=2000,
+                   moves=emcee.moves.GaussianMove(0.5))
+    assert np.all(np.abs(res.samples[:, 0]) > 2)          # no walker changed mode
+    assert res.ess[0] > 200                                # τ within a mode is short
+    assert res.rhat[0] > 1.5 and res.ess_bulk[0] < 50
+    assert np.all(res.rhat[1:] < 1.1)                     # the other coordinates agree
+
+
+def test_too_short_a_retained_chain_gives_nan_diagnostics():
+    target = correlated_gaussian(2, seed=4)
+    res = mcmc.run(mcmc.init(target, target.mean, rng=1), target, min_steps=2, max_steps=2)
+    assert res.chain.shape[1] < 4 and np.all(np.isnan(res.rhat)) and np.all(np.isnan(res.ess_bulk))

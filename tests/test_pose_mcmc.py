@@ -479,9 +479,13 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     assert np.all(result.joints3d_q05 <= result.joints3d) and np.all(result.joints3d <= result.joints3d_q95)
     ex = result.extras
     assert ex["samples3d"].shape == (T, 200, J, 3) and ex["samples_latent"].shape == (T, 200, 2)
-    for key in ("ess", "acceptance", "autocorr_time"):
+    for key in ("ess", "ess_bulk", "ess_tail", "rhat", "acceptance", "autocorr_time"):
         assert ex[key].shape == (T,) and np.all(np.isfinite(ex[key]))
     assert np.all(ex["ess"] >= 200)
+    # The τ-based ESS says >= 200 on every frame; comparing the walkers says frame 0's (the unconverged,
+    # non-Gaussian one below) disagree: R̂ > 1.1 and a bulk ESS under 200. The converged frames agree.
+    assert ex["rhat"][0] > 1.1 and ex["ess_bulk"][0] < 200 and not ex["converged"][0]
+    assert np.all(ex["rhat"][ex["converged"]] < 1.1)
     # A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged (as is a run
     # whose final τ estimate says it stopped short). Frame 0 (no dynamics) is far from Gaussian (τ ~ 200
     # steps) and some later frames too (τ ~ 100 measured on this sequence): the run length is the τ
@@ -577,7 +581,7 @@ def test_cli_history_option(tmp_path, capsys):
     assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "mcmc",
                  "--history", "gaussian", "--quiet", "--out", str(out)]) == 0
     assert load_result(out).n_frames == 3
-    capsys.readouterr()
+    assert "sampler: R̂ > 1.1 on" in capsys.readouterr().out
     assert main(["diagnose", "--result", str(out), "--out", str(tmp_path / "diag"), "--quiet"]) == 0
     assert "of 3 frames fit the keypoints worse than 8.5 px RMS" in capsys.readouterr().out
     assert (tmp_path / "diag" / "image_fit.png").exists()

@@ -6,6 +6,7 @@ Typical use, starting from a MAP point ``theta_map``::
     result = run(state, density, min_steps=500, max_steps=20_000)
     result.samples          # (S, n) draws after burn-in and thinning
     result.ess, result.tau  # per-dimension effective sample size and autocorrelation time
+    result.rhat, result.ess_bulk, result.ess_tail   # the walkers compared with each other
 
 Choices (see docs/inference.md for the measurements behind them):
 
@@ -19,7 +20,11 @@ Choices (see docs/inference.md for the measurements behind them):
 - **ESS** of dimension i is ``n_walkers · (n_steps − burn_in) / τ_i`` where τ_i is re-estimated on the chain
   after burn-in (thinned per dimension by the whole chain's τ, :func:`thinned_time`): the number of
   post-burn-in walker positions divided by the autocorrelation time. The thinning of ``samples`` does not
-  change it.
+  change it. It trusts τ, and a τ estimated on a chain shorter than ~50 τ is biased low (on the hardest golf
+  frames of ``benchmarks/bench_mcmc_tracking.py``, 5000 steps gave τ ≈ 350 where 40 000 gave ≈ 2300).
+  So the result also has the rank-normalised split R̂ and the bulk and tail ESS of the retained draws
+  (:mod:`sgprob.inference.convergence`, Vehtari et al. 2021), which treat each walker as a chain and so see
+  walkers that stay in different parts of the posterior.
 - **Moves**: :func:`default_moves` - emcee's ``DEMove`` (differential evolution), which gave the smallest τ of
   the moves tried on correlated 10-D and 30-D Gaussians (3x to 5x smaller than the default stretch move).
 - **Randomness**: emcee draws from its own ``numpy.random.RandomState``, never the global one; :func:`init`
@@ -43,6 +48,7 @@ import numpy as np
 import scipy.fft
 
 from sgprob.errors import InputError
+from sgprob.inference import convergence
 from sgprob.logdensity import LogDensity, ParameterLayout, as_theta
 
 __all__ = [
@@ -164,6 +170,8 @@ class SamplingResult:
     acceptance_fraction : (W,) over the whole run.
     tau : (n,) integrated autocorrelation time in steps, estimated after burn-in.
     ess : (n,) effective sample size, ``n_walkers · (n_steps − burn_in) / tau``.
+    rhat, ess_bulk, ess_tail : (n,) rank-normalised split R̂ and bulk / tail ESS of the retained draws, each
+        walker a chain (:mod:`sgprob.inference.convergence`); NaN with fewer than 4 retained draws per walker.
     n_steps, burn_in, thin : steps run, discarded, and the thinning interval.
     converged : whether the τ rule was met before ``max_steps`` (and the length rule holds for the
         reported ``tau`` as well).
@@ -175,6 +183,9 @@ class SamplingResult:
     acceptance_fraction: np.ndarray
     tau: np.ndarray
     ess: np.ndarray
+    rhat: np.ndarray
+    ess_bulk: np.ndarray
+    ess_tail: np.ndarray
     n_steps: int
     burn_in: int
     thin: int
@@ -377,9 +388,9 @@ def run(
     rng : if given, re-seeds emcee's RandomState from it; otherwise the state's RNG state continues.
     progress : show a tqdm bar.
     pool : an object with ``map``; then ``density.logp`` is evaluated walker by walker through it.
-    min_ess, max_extra_steps : a run that reaches ``max_steps`` unconverged with a smallest ESS below
-        ``min_ess`` goes on, by up to ``max_extra_steps`` more steps, until its ESS (re-estimated after each
-        extension, sized from the current τ) reaches ``min_ess``; it stays ``converged=False``.
+    min_ess, max_extra_steps : a run that reaches ``max_steps`` unconverged with a smallest ESS (τ-based or
+        bulk) below ``min_ess`` goes on, by up to ``max_extra_steps`` more steps, until both reach ``min_ess``
+        (re-estimated after each extension, sized from the current τ); it stays ``converged=False``.
     """
     min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
     if not (2 <= min_steps <= max_steps):
@@ -429,10 +440,13 @@ def run(
         # The loop always ends with a check at the last step: tau is the whole chain's estimate.
         burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
         limit = max_steps + int(max_extra_steps)
-        while min_ess > 0 and not converged and sampler.iteration < limit and not np.all(ess >= min_ess):
-            # Enough steps for min_ess at the current τ (10 % spare), at least one check interval.
-            needed = burn + 1.1 * min_ess * np.nanmax(tau_after) / state.n_walkers if np.all(np.isfinite(tau_after)) \
-                else limit
+        while min_ess > 0 and not converged and sampler.iteration < limit:
+            smallest = min(np.min(ess), np.min(_between_walkers(_retained(sampler, burn, thin))["ess_bulk"]))
+            if smallest >= min_ess:
+                break
+            # ESS grows about linearly with the post-burn-in length: size the extension by the shortfall
+            # (10 % spare), at least one check interval.
+            needed = burn + 1.1 * (sampler.iteration - burn) * min_ess / smallest if smallest > 0 else limit
             chunk = int(min(limit - sampler.iteration, max(check_every, math.ceil(needed) - sampler.iteration)))
             sampler.run_mcmc(None, chunk, skip_initial_state_check=True)
             if bar is not None:
@@ -447,22 +461,38 @@ def run(
     # The rule was checked on the estimate of the check (whole chain, thinned); the τ reported is the
     # post-burn-in one, which can be a few per cent larger. The flag holds for the reported τ too.
     converged = converged and bool(np.all(tau_factor * tau < n_steps))
-    chain = np.swapaxes(sampler.get_chain(discard=burn, thin=thin), 0, 1)
+    chain = _retained(sampler, burn, thin)
     chain_lp = sampler.get_log_prob(discard=burn, thin=thin).T
     last = sampler.get_last_sample()
     final = EnsembleState(np.array(last.coords), np.array(last.log_prob), sampler.rng_state())
+    between = _between_walkers(chain)
     return SamplingResult(
         chain=np.ascontiguousarray(chain),
         chain_log_prob=np.ascontiguousarray(chain_lp),
         acceptance_fraction=np.asarray(sampler.acceptance_fraction, dtype=float),
         tau=np.asarray(tau, dtype=float),
         ess=np.asarray(ess, dtype=float),
+        **between,
         n_steps=n_steps,
         burn_in=burn,
         thin=thin,
         converged=converged,
         state=final,
     )
+
+
+def _retained(sampler, burn: int, thin: int) -> np.ndarray:
+    """(W, S_w, n) the walkers' draws after burn-in and thinning."""
+    return np.swapaxes(sampler.get_chain(discard=burn, thin=thin), 0, 1)
+
+
+def _between_walkers(chain: np.ndarray) -> dict:
+    """R̂ and bulk / tail ESS of ``chain (W, S_w, n)`` (NaN when S_w < 4: too few draws to split)."""
+    if chain.shape[1] < 4:
+        nan = np.full(chain.shape[-1], np.nan)
+        return {"rhat": nan, "ess_bulk": nan.copy(), "ess_tail": nan.copy()}
+    return {"rhat": convergence.split_rhat(chain), "ess_bulk": convergence.ess_bulk(chain),
+            "ess_tail": convergence.ess_tail(chain)}
 
 
 def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:

@@ -540,7 +540,8 @@ class FrameSamples:
     mode: (dim,) the θ of the φ-mode the sampler was centred on.
     final_theta: (W, dim) the walkers' θ at the last step (near-independent draws, for rank statistics).
     ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
-    in steps; acceptance: mean acceptance fraction; n_steps, converged: the run's length and whether
+    in steps; rhat, ess_bulk, ess_tail: (dim,) the walkers compared with each other (``mcmc.SamplingResult``;
+    on a chain too short for its τ, ``ess`` is optimistic and these are not); acceptance: mean acceptance fraction; n_steps, converged: the run's length and whether
     the τ rule was met; runtime_s: wall time of mode search + Laplace + sampling;
     proposal_components: the t's of the independence proposal (:func:`mixture_proposal`); proposal_ess: the
     effective sample size ``1 / Σ w²`` of the normalised importance weights of its last round of draws (of
@@ -552,6 +553,9 @@ class FrameSamples:
     final_theta: np.ndarray
     ess: np.ndarray
     tau: np.ndarray
+    rhat: np.ndarray
+    ess_bulk: np.ndarray
+    ess_tail: np.ndarray
     acceptance: float
     n_steps: int
     converged: bool
@@ -702,6 +706,7 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
 
     return FrameSamples(theta=to_theta(result.samples), mode=to_theta(np.zeros((1, white.dim)))[0],
                         final_theta=to_theta(result.state.coords), ess=result.ess, tau=result.tau,
+                        rhat=result.rhat, ess_bulk=result.ess_bulk, ess_tail=result.ess_tail,
                         acceptance=float(np.mean(result.acceptance_fraction)), n_steps=result.n_steps,
                         converged=result.converged, runtime_s=time.perf_counter() - started,
                         proposal_components=len(components), proposal_ess=float(1.0 / np.sum(weights ** 2)),
@@ -735,6 +740,9 @@ class _FrameSummary:
     store_joints: np.ndarray
     log_posterior: float
     ess: float
+    ess_bulk: float
+    ess_tail: float
+    rhat: float
     tau: float
     acceptance: float
     n_steps: int
@@ -773,6 +781,9 @@ def _sample_job(job: _FrameJob, rng: np.random.Generator) -> _FrameSummary:
             **_draw_summary(model, th, cfg.n_store, rng),
             log_posterior=float(posterior.logp(mean)),
             ess=float(np.min(fs.ess)),
+            ess_bulk=float(np.min(fs.ess_bulk)),
+            ess_tail=float(np.min(fs.ess_tail)),
+            rhat=float(np.max(fs.rhat)),
             tau=float(np.max(fs.tau)),
             acceptance=fs.acceptance,
             n_steps=fs.n_steps,
@@ -881,6 +892,9 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
     position, rvec = model.skeleton.root_pose_from_channels(G)
     extras = {
         "ess": np.array([o.ess for o in out]),
+        "ess_bulk": np.array([o.ess_bulk for o in out]),
+        "ess_tail": np.array([o.ess_tail for o in out]),
+        "rhat": np.array([o.rhat for o in out]),
         "acceptance": np.array([o.acceptance for o in out]),
         "autocorr_time": np.array([o.tau for o in out]),
         "n_steps": np.array([o.n_steps for o in out], dtype=np.int64),
