@@ -162,6 +162,13 @@ def part_sbc(args) -> dict:
                        "coverage_90_pooled": float(cal.inside.mean()),
                        "rank_chi2_p": dict(zip(cal.names, p.round(4).tolist())),
                        "min_rank_p": float(p.min()), "ess_min": float(cal.ess.min()),
+                       "ess_bulk_min": float(np.nanmin(cal.ess_bulk)), "rhat_max": float(np.nanmax(cal.rhat)),
+                       # Does poor mixing show in the calibration? Pooled coverage of the draws whose walkers
+                       # agree (R̂ <= 1.1) and of the others.
+                       "coverage_90_pooled_by_rhat": {
+                           name: {"draws": int(sel.sum()),
+                                  "coverage_90_pooled": float(cal.inside[sel].mean()) if sel.any() else None}
+                           for name, sel in (("rhat<=1.1", cal.rhat <= 1.1), ("rhat>1.1", cal.rhat > 1.1))},
                        "sampling_s_per_draw": float(cal.runtime_s.mean()),
                        "converged_fraction": float(cal.converged.mean()),
                        # Acceptance and latent coverage near / away from the training latents (σ²(x) of the truth).

@@ -363,6 +363,11 @@ def test_rhat_and_bulk_ess_report_walkers_stuck_in_different_modes(gauss6_result
     assert res.ess[0] > 200                                # τ within a mode is short
     assert res.rhat[0] > 1.5 and res.ess_bulk[0] < 50
     assert np.all(res.rhat[1:] < 1.1)                     # the other coordinates agree
+    # The τ rule is met, the bulk ESS is not: min_ess runs the chain on to its limit (and cannot fix it).
+    assert res.converged and res.n_steps < 2000
+    more = mcmc.run(mcmc.init_at(target, coords, rng=3), target, min_steps=500, max_steps=2000,
+                    moves=emcee.moves.GaussianMove(0.5), min_ess=200, max_extra_steps=1000)
+    assert more.n_steps == 3000 and more.converged and more.ess_bulk[0] < 200
 
 
 def test_too_short_a_retained_chain_gives_nan_diagnostics():

@@ -452,8 +452,9 @@ def test_simulation_based_calibration(case, pca_bundle, bundle):
     version is benchmarks/bench_mcmc_tracking.py.
     """
     n = 30
-    # max_steps = 600 (instead of 5000) keeps the test short; 32 walkers (instead of 16) keep the ESS of
-    # such a truncated run above 200 (the default run lasts 50 τ steps: ESS ≈ 16 · 50 ≈ 800).
+    # max_steps = 600 (instead of 5000) keeps the test short; 32 walkers (instead of 16) keep the τ-based
+    # ESS of such a truncated run above 200 (the default run lasts 50 τ steps: ESS ≈ 16 · 50 ≈ 800). The
+    # bulk ESS, comparing the walkers, is lower on some draws (PPCA: ~100 on a few): only its median is held.
     cal = pm.calibrate(pca_bundle if case == "pca" else bundle, KEYPOINTS, n, rng=11, n_jobs=2,
                        joints=["Head_end", "LeftHand"], latent="isotropic" if case == "pca" else "training",
                        config=pm.McmcConfig(min_steps=100, check_every=50, max_steps=600, n_walkers=32))
@@ -465,6 +466,7 @@ def test_simulation_based_calibration(case, pca_bundle, bundle):
     p = cal.rank_pvalues(bins=5)
     assert np.all(p > 0.01 / len(p)), dict(zip(cal.names, p))
     assert np.all(cal.ess > 200)
+    assert cal.ess_bulk.shape == cal.rhat.shape == (n,) and np.median(cal.ess_bulk) > 200
 
 
 def test_track_end_to_end(bundle, observed, tmp_path):

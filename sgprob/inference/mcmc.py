@@ -388,9 +388,10 @@ def run(
     rng : if given, re-seeds emcee's RandomState from it; otherwise the state's RNG state continues.
     progress : show a tqdm bar.
     pool : an object with ``map``; then ``density.logp`` is evaluated walker by walker through it.
-    min_ess, max_extra_steps : a run that reaches ``max_steps`` unconverged with a smallest ESS (τ-based or
-        bulk) below ``min_ess`` goes on, by up to ``max_extra_steps`` more steps, until both reach ``min_ess``
-        (re-estimated after each extension, sized from the current τ); it stays ``converged=False``.
+    min_ess, max_extra_steps : a run that ends (by the τ rule or at ``max_steps``) with a smallest ESS, τ-based
+        or bulk, below ``min_ess`` goes on until both reach ``min_ess`` (re-estimated after each extension,
+        sized from the shortfall), at most to ``max_steps + max_extra_steps`` steps; ``converged`` stays what
+        the τ rule said.
     """
     min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
     if not (2 <= min_steps <= max_steps):
@@ -440,7 +441,7 @@ def run(
         # The loop always ends with a check at the last step: tau is the whole chain's estimate.
         burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
         limit = max_steps + int(max_extra_steps)
-        while min_ess > 0 and not converged and sampler.iteration < limit:
+        while min_ess > 0 and sampler.iteration < limit:
             smallest = min(np.min(ess), np.min(_between_walkers(_retained(sampler, burn, thin))["ess_bulk"]))
             if smallest >= min_ess:
                 break

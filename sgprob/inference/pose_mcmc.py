@@ -112,11 +112,11 @@ class McmcConfig:
         (``docs/uncertainty.md``, "Calibration").
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
-    min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that reaches ``max_steps`` without meeting
-        the τ rule and with fewer than ``min_ess`` effective samples (e.g. 200, the issue's target) runs up to
-        ``ess_extension · max_steps`` more steps to get them (:func:`mcmc.run`); it is still reported as not
-        converged. Off by default: on the walk the longer chains also find longer τ, so some frames still end
-        below 200, and single frames take 7-9 s (``docs/uncertainty.md``).
+    min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that ends with fewer than ``min_ess``
+        effective samples, τ-based or bulk (e.g. 200, the issue's target), runs on to get them, up to
+        ``max_steps · (1 + ess_extension)`` steps in all (:func:`mcmc.run`); ``converged`` stays the τ rule's.
+        Off by default: on the hardest frames the longer chains also find longer τ, so some still end below
+        200, and single frames take 7-9 s (``docs/uncertainty.md``).
     refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
     hessian_step: finite-difference step of the Laplace Hessian (in φ units).
     n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
@@ -932,7 +932,8 @@ class CalibrationResult:
     names: (m,) quantity names. ranks: (N, m) rank of the truth among L posterior draws (0..L).
     inside: (N, m) whether the truth lies in the draws' 5 %-95 % interval. L: draws per rank.
     ess, runtime_s, acceptance, converged: (N,) the sampler's min ESS, wall time, mean acceptance fraction
-    and convergence flag per draw. truth_variance: (N,) σ²(x) at the drawn latent (how far it lies from the
+    and convergence flag per draw. ess_bulk, rhat: (N,) smallest bulk ESS and largest R̂ (the walkers compared,
+    ``mcmc.SamplingResult``). truth_variance: (N,) σ²(x) at the drawn latent (how far it lies from the
     training latents).
     """
 
@@ -945,6 +946,8 @@ class CalibrationResult:
     acceptance: np.ndarray
     converged: np.ndarray
     truth_variance: np.ndarray
+    ess_bulk: np.ndarray
+    rhat: np.ndarray
 
     def coverage(self) -> np.ndarray:
         """(m,) fraction of draws whose 90 % interval covers the truth."""
@@ -1024,7 +1027,7 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     return CalibrationResult(names, column.get("ranks"), column.get("inside"),
                              min(int(L), int(column["n_ranked"].min())) if out else int(L), column.get("ess"),
                              column.get("runtime_s"), column.get("acceptance"), column.get("converged"),
-                             column.get("truth_variance"))
+                             column.get("truth_variance"), column.get("ess_bulk"), column.get("rhat"))
 
 
 @dataclass
@@ -1074,4 +1077,5 @@ def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
         lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
         return {"ranks": np.sum(qs[pick] < qt, axis=0), "inside": (qt[0] >= lo) & (qt[0] <= hi),
                 "ess": float(np.min(fs.ess)), "runtime_s": fs.runtime_s, "acceptance": fs.acceptance,
-                "converged": fs.converged, "truth_variance": float(prior.predict(x)[1]), "n_ranked": len(pick)}
+                "converged": fs.converged, "truth_variance": float(prior.predict(x)[1]), "n_ranked": len(pick),
+                "ess_bulk": float(np.min(fs.ess_bulk)), "rhat": float(np.max(fs.rhat))}
