@@ -75,3 +75,15 @@ def test_constant_dimension_counts_every_draw():
 def test_bad_shapes_are_refused(shape):
     with pytest.raises(InputError, match="chains must have shape"):
         convergence.ess_bulk(np.zeros(shape))
+
+
+def test_ranks_average_ties_and_summary_is_the_three():
+    from scipy.stats import rankdata
+
+    v = np.random.default_rng(8).integers(0, 5, (3, 200)).astype(float)   # many ties
+    np.testing.assert_array_equal(convergence._ranks(v), rankdata(v, axis=1))
+    chains = ar1_chains(8, 120, 3, 0.7, np.random.default_rng(9))
+    both = convergence.summary(chains)
+    np.testing.assert_array_equal(both["rhat"], convergence.split_rhat(chains))
+    np.testing.assert_array_equal(both["ess_bulk"], convergence.ess_bulk(chains))
+    np.testing.assert_array_equal(both["ess_tail"], convergence.ess_tail(chains))

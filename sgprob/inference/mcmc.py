@@ -170,8 +170,9 @@ class SamplingResult:
     acceptance_fraction : (W,) over the whole run.
     tau : (n,) integrated autocorrelation time in steps, estimated after burn-in.
     ess : (n,) effective sample size, ``n_walkers · (n_steps − burn_in) / tau``.
-    rhat, ess_bulk, ess_tail : (n,) rank-normalised split R̂ and bulk / tail ESS of the retained draws, each
-        walker a chain (:mod:`sgprob.inference.convergence`); NaN with fewer than 4 retained draws per walker.
+    rhat, ess_bulk, ess_tail : (n,) rank-normalised split R̂ and bulk / tail ESS of the retained draws (at most
+        100 per walker, evenly spaced), each walker a chain (:mod:`sgprob.inference.convergence`); NaN with
+        fewer than 4 retained draws per walker.
     n_steps, burn_in, thin : steps run, discarded, and the thinning interval.
     converged : whether the τ rule was met before ``max_steps`` (and the length rule holds for the
         reported ``tau`` as well).
@@ -442,7 +443,9 @@ def run(
         burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
         limit = max_steps + int(max_extra_steps)
         while min_ess > 0 and sampler.iteration < limit:
-            smallest = min(np.min(ess), np.min(_between_walkers(_retained(sampler, burn, thin))["ess_bulk"]))
+            # (Fewer than 4 draws per walker have no bulk ESS: count it as none.)
+            bulk = np.nan_to_num(_between_walkers(_retained(sampler, burn, thin))["ess_bulk"], nan=0.0)
+            smallest = min(np.min(ess), np.min(bulk))
             if smallest >= min_ess:
                 break
             # ESS grows about linearly with the post-burn-in length: size the extension by the shortfall
@@ -487,13 +490,17 @@ def _retained(sampler, burn: int, thin: int) -> np.ndarray:
     return np.swapaxes(sampler.get_chain(discard=burn, thin=thin), 0, 1)
 
 
+_DIAGNOSTIC_DRAWS = 100
+
+
 def _between_walkers(chain: np.ndarray) -> dict:
-    """R̂ and bulk / tail ESS of ``chain (W, S_w, n)`` (NaN when S_w < 4: too few draws to split)."""
+    """R̂ and bulk / tail ESS of ``chain (W, S_w, n)`` (NaN when S_w < 4: too few draws to split), on at most
+    ``_DIAGNOSTIC_DRAWS`` draws per walker, evenly spaced: their cost grows with the draws (~0.1 s for 300 per
+    walker of 68 dimensions, a sixth of a quick frame's sampling), and a sub-sample's ESS can only be smaller."""
     if chain.shape[1] < 4:
         nan = np.full(chain.shape[-1], np.nan)
         return {"rhat": nan, "ess_bulk": nan.copy(), "ess_tail": nan.copy()}
-    return {"rhat": convergence.split_rhat(chain), "ess_bulk": convergence.ess_bulk(chain),
-            "ess_tail": convergence.ess_tail(chain)}
+    return convergence.summary(chain[:, ::math.ceil(chain.shape[1] / _DIAGNOSTIC_DRAWS)])
 
 
 def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:
