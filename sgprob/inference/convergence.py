@@ -25,7 +25,7 @@ from sgprob.errors import InputError
 
 def _check(chains) -> np.ndarray:
     """``chains (M, N, n)`` validated, as a contiguous ``(n, M, N)`` array: every reduction below runs along
-    the draws of one dimension, which the transposed layout keeps contiguous (3-10x faster)."""
+    the draws of one dimension, which this layout keeps contiguous in memory."""
     x = np.asarray(chains, dtype=float)
     if x.ndim != 3 or x.shape[0] < 1 or x.shape[1] < 4:
         raise InputError(f"chains must have shape (chains, draws >= 4, dims), got {np.shape(chains)}")
