@@ -157,9 +157,11 @@ def cmd_track(args: argparse.Namespace) -> str:
 
 
 def _mixing_summary(rhat: np.ndarray, ess_bulk: np.ndarray) -> str:
-    """The MCMC frames whose walkers disagree (R̂ > 1.1) or give fewer than 200 effective samples."""
-    return (f"; sampler: R̂ > 1.1 on {int(np.sum(rhat > 1.1))} of {len(rhat)} frames, bulk ESS < 200 on "
-            f"{int(np.sum(ess_bulk < 200))} (min {np.nanmin(ess_bulk):.0f})" if len(rhat) else "")
+    """The MCMC frames whose walkers disagree (R̂ above UNMIXED_RHAT) or give fewer than 200 effective samples."""
+    from sgprob.inference.convergence import UNMIXED_RHAT
+
+    return (f"; sampler: R̂ > {UNMIXED_RHAT} on {int(np.sum(rhat > UNMIXED_RHAT))} of {len(rhat)} frames, bulk "
+            f"ESS < 200 on {int(np.sum(ess_bulk < 200))} (min {np.nanmin(ess_bulk):.0f})" if len(rhat) else "")
 
 
 def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:
@@ -229,6 +231,10 @@ def cmd_diagnose(args: argparse.Namespace) -> str:
         misfit = summary["image_misfit"]
         text += (f"; {len(misfit['frames'])} of {summary['frames']} frames fit the keypoints worse than "
                  f"{misfit['threshold_px']:.1f} px RMS")
+    if "unmixed_frames" in summary:
+        from sgprob.inference.convergence import UNMIXED_RHAT
+
+        text += f"; R̂ > {UNMIXED_RHAT} on {len(summary['unmixed_frames'])} of {summary['frames']} frames"
     return text
 
 

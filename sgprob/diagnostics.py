@@ -40,6 +40,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from sgprob.errors import InputError, SgprobError
+from sgprob.inference.convergence import UNMIXED_RHAT
 from sgprob.plots import plot_uncertainty, result_arrays
 from sgprob.results import image_misfit, misfit_threshold
 
@@ -162,6 +163,9 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
             summary[key] = _stats(stats[key])
         else:
             missing.append(key)
+    if "rhat" in stats:
+        # Walkers that disagree (R̂ > 1.1): intervals less certain than they look.
+        summary["unmixed_frames"] = np.flatnonzero(np.nanmax(stats["rhat"], axis=1) > UNMIXED_RHAT).tolist()
     if stats:
         fig, axes = plt.subplots(len(stats), 1, figsize=(8, 2.3 * len(stats)), sharex=True, squeeze=False)
         for ax, (key, v) in zip(axes[:, 0], stats.items()):

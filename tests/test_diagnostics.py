@@ -71,6 +71,7 @@ def test_full_result_writes_every_figure(files, tmp_path):
     assert summary["per_joint_coverage_90"] == {"root": 1.0, "lfemur": 1.0, "ltibia": 0.0, "head": 0.0}
     assert summary["chains"] == 3 and summary["selected_frames"] == [1, 3]
     assert summary["rhat"]["max"] == pytest.approx(1.4) and summary["ess_bulk"]["min"] == 20
+    assert summary["unmixed_frames"] == [2]
     assert set(summary["arviz"]) == {"x_t1", "x_t3"}
     # AR(1) draws with rho = 0.8 have an ESS well below the number of draws.
     assert all(e < 0.6 * S for e in summary["arviz"]["x_t1"]["ess_bulk"])

@@ -585,7 +585,8 @@ def test_cli_history_option(tmp_path, capsys):
     assert load_result(out).n_frames == 3
     assert "sampler: R̂ > 1.1 on" in capsys.readouterr().out
     assert main(["diagnose", "--result", str(out), "--out", str(tmp_path / "diag"), "--quiet"]) == 0
-    assert "of 3 frames fit the keypoints worse than 8.5 px RMS" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "of 3 frames fit the keypoints worse than 8.5 px RMS" in printed and "R̂ > 1.1 on" in printed
     assert (tmp_path / "diag" / "image_fit.png").exists()
     assert main(["track", "--model", str(model), "--observations", str(obs), "--history", "gaussian",
                  "--out", str(out)]) == 2

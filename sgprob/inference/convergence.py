@@ -22,6 +22,11 @@ from scipy.fft import next_fast_len
 
 from sgprob.errors import InputError
 
+# R̂ above which a frame's walkers are taken not to have mixed: the usual 1.1. (Vehtari et al. ask 1.01 of long
+# chains; the largest of 68 dimensions' R̂ over 16 walkers of <= 100 draws is 1.01-1.03 at the median frame of
+# benchmarks/bench_mcmc_tracking.py's sequences.)
+UNMIXED_RHAT = 1.1
+
 
 def _check(chains) -> np.ndarray:
     """``chains (M, N, n)`` validated, as a contiguous ``(n, M, N)`` array: every reduction below runs along
