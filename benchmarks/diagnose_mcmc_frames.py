@@ -3,7 +3,7 @@
 The golf sequence of ``bench_mcmc_tracking.py --parts cost`` (SGPLVM, q = 2, 80 frames) is tracked by MAP,
 then the chosen frames are sampled as ``pose_mcmc.track(..., history="map")`` samples them (each frame's own
 generator, so a frame gives the same chain as in that run). Per frame: time, steps, the largest τ, the
-smallest ESS, acceptance, the independence proposal's components and the effective sample size of its last
+smallest ESS (τ-based and bulk), the largest R̂, acceptance, the independence proposal's components and the effective sample size of its last
 round of importance draws, and the shape of the posterior the chain found, in the Laplace-whitened
 coordinates u that the independence proposal is built on (a Gaussian posterior would have identity
 covariance there): the range of the eigenvalues of the draws' covariance, the distance of their mean from
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     model = state.model
     rngs = mcmc.spawn_generators(np.random.default_rng(0), len(estimates))   # as track(rng=0) spawns them
     x = model.params.slices["x"]
-    print("frame   s  steps  tau  ESS  accept | proposal: t's  ESS | draws in u: cov eigenvalues  |mean|"
+    print("frame   s  steps  tau  ESS bulk  R-hat accept | proposal: t's  ESS | draws in u: cov eigenvalues  |mean|"
           " | sigma2(x): draws (5-95 %)  mode | MPJPE mm")
     for t in frames:
         posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], histories[t],
@@ -64,7 +64,8 @@ def main(argv=None) -> int:
         joints = model.skeleton.forward(model.layout.join(fs.theta[:, model.params.slices["G"]],
                                                           fs.theta[:, model.params.slices["y"]]))
         error = np.linalg.norm(joints.mean(axis=0) - truth.joints3d[t], axis=-1).mean() * 1000
-        print(f"{t:5d} {fs.runtime_s:4.2f} {fs.n_steps:5d} {fs.tau.max():4.0f} {fs.ess.min():4.0f} {fs.acceptance:6.3f}"
+        print(f"{t:5d} {fs.runtime_s:4.2f} {fs.n_steps:5d} {fs.tau.max():4.0f} {fs.ess.min():4.0f} "
+              f"{fs.ess_bulk.min():4.0f} {fs.rhat.max():6.2f} {fs.acceptance:6.3f}"
               f" | {fs.proposal_components:2d} {fs.proposal_ess:6.1f}"
               f" | {eig.min():5.2f}-{eig.max():5.2f} {np.linalg.norm(u.mean(axis=0)):5.2f}"
               f" | {np.quantile(var, 0.05):.4f}-{np.quantile(var, 0.95):.4f} {var_mode:.4f} | {error:5.1f}", flush=True)
