@@ -5,8 +5,8 @@ Parts (``--parts``, comma-separated):
 - ``cost``: for both histories (``McmcConfig.history``), golf - prior from cmuGolf.bvh frames 80:400 (35 poses, SGPLVM, q = 2), observations simulated
   from frames 82:402 (every 4th, 30 fps) with the paper's golf keypoints (``PAPER_KEYPOINTS["golf"]``: knees,
   ankles, head, hands; σ = 3 px). Per frame: MAP time, sampling time (mode refinement + Laplace + mixture proposal +
-  emcee run), steps, max τ, min ESS (τ-based, bulk and tail), R̂, acceptance; plus MPJPE, coverage of the truth by the 5-95 % intervals
-  of every joint coordinate and their mean width.
+  emcee run), steps, max τ, min ESS (τ-based, bulk and tail), R̂, acceptance; plus MPJPE, coverage of the truth by
+  the 5-95 % intervals of every joint coordinate and their mean width.
 - ``jobs``: the same sequence (first ``--frames`` frames, ``history="map"``, whose frames are independent)
   with n_jobs=1 and n_jobs=2: wall time of the sampling stage and the speed-up; the results must be identical.
 - ``walk``: held-out walk - prior from one cycle of 35_01 (AMC frames 0:140, 35 poses), observations of
@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprob.inference import pose_mcmc as pm
+from sgprob.inference.convergence import UNMIXED_RHAT
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
@@ -108,7 +109,7 @@ def summarise(result, truth) -> dict:
         "ess_bulk_min": {"median": float(np.median(ex["ess_bulk"])), "min": float(ex["ess_bulk"].min())},
         "ess_tail_min": {"median": float(np.median(ex["ess_tail"])), "min": float(ex["ess_tail"].min())},
         "rhat_max": {"median": float(np.median(ex["rhat"])), "max": float(ex["rhat"].max()),
-                     "frames_above_1.1": int(np.sum(ex["rhat"] > 1.1))},
+                     "frames_above_1.1": int(np.sum(ex["rhat"] > UNMIXED_RHAT))},
         "ess_bulk_of_converged_frames_min": float(ex["ess_bulk"][ex["converged"]].min()) if ex["converged"].any()
         else None,
         "acceptance": {"median": float(np.median(ex["acceptance"])), "min": float(ex["acceptance"].min())},
@@ -168,7 +169,8 @@ def part_sbc(args) -> dict:
                        "coverage_90_pooled_by_rhat": {
                            name: {"draws": int(sel.sum()),
                                   "coverage_90_pooled": float(cal.inside[sel].mean()) if sel.any() else None}
-                           for name, sel in (("rhat<=1.1", cal.rhat <= 1.1), ("rhat>1.1", cal.rhat > 1.1))},
+                           for name, sel in (("rhat<=1.1", cal.rhat <= UNMIXED_RHAT),
+                                             ("rhat>1.1", cal.rhat > UNMIXED_RHAT))},
                        "sampling_s_per_draw": float(cal.runtime_s.mean()),
                        "converged_fraction": float(cal.converged.mean()),
                        # Acceptance and latent coverage near / away from the training latents (σ²(x) of the truth).

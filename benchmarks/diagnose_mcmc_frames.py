@@ -3,11 +3,11 @@
 The golf sequence of ``bench_mcmc_tracking.py --parts cost`` (SGPLVM, q = 2, 80 frames) is tracked by MAP,
 then the chosen frames are sampled as ``pose_mcmc.track(..., history="map")`` samples them (each frame's own
 generator, so a frame gives the same chain as in that run). Per frame: time, steps, the largest τ, the
-smallest ESS (τ-based and bulk), the largest R̂, acceptance, the independence proposal's components and the effective sample size of its last
-round of importance draws, and the shape of the posterior the chain found, in the Laplace-whitened
-coordinates u that the independence proposal is built on (a Gaussian posterior would have identity
-covariance there): the range of the eigenvalues of the draws' covariance, the distance of their mean from
-the mode, and the range of σ²(x) over the draws against σ²(x) at the mode.
+smallest ESS (τ-based and bulk), the largest R̂, acceptance, the independence proposal's components and the
+effective sample size of its last round of importance draws, and the shape of the posterior the chain found,
+in the Laplace-whitened coordinates u that the independence proposal is built on (a Gaussian posterior would
+have identity covariance there): the range of the eigenvalues of the draws' covariance, the distance of their
+mean from the mode, and the range of σ²(x) over the draws against σ²(x) at the mode.
 
 Run::
 

@@ -116,7 +116,7 @@ class McmcConfig:
         effective samples, τ-based or bulk (e.g. 200, the issue's target), runs on to get them, up to
         ``max_steps · (1 + ess_extension)`` steps in all (:func:`mcmc.run`); ``converged`` stays the τ rule's.
         Off by default: on the hardest frames the longer chains also find longer τ, so some still end below
-        200, and single frames take 7-9 s (``docs/uncertainty.md``).
+        200, and single frames take 5-9 s (``docs/uncertainty.md``).
     refine_iters: L-BFGS iterations to move the MAP point to the mode of the sampled φ-density.
     hessian_step: finite-difference step of the Laplace Hessian (in φ units).
     n_store: posterior draws stored per frame (``samples3d``, ``samples_latent``; 0 stores none).
@@ -541,8 +541,9 @@ class FrameSamples:
     final_theta: (W, dim) the walkers' θ at the last step (near-independent draws, for rank statistics).
     ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
     in steps; rhat, ess_bulk, ess_tail: (dim,) the walkers compared with each other (``mcmc.SamplingResult``;
-    on a chain too short for its τ, ``ess`` is optimistic and these are not); acceptance: mean acceptance fraction; n_steps, converged: the run's length and whether
-    the τ rule was met; runtime_s: wall time of mode search + Laplace + sampling;
+    on a chain too short for its τ, ``ess`` is optimistic and these are not); acceptance: mean acceptance
+    fraction; n_steps, converged: the run's length and whether the τ rule was met; runtime_s: wall time of
+    mode search + Laplace + sampling;
     proposal_components: the t's of the independence proposal (:func:`mixture_proposal`); proposal_ess: the
     effective sample size ``1 / Σ w²`` of the normalised importance weights of its last round of draws (of
     ``McmcConfig.proposal_draws``): how well the proposal covers the posterior.
