@@ -108,6 +108,8 @@ def score(truth_path: Path, result_path: Path, obs_path: Path) -> dict:
         true = t["joints3d"][:, [[str(n) for n in t["joint_names"]].index(n) for n in names]]
         est = r["joints3d"]
         bounds = (r["joints3d_q05"], r["joints3d_q95"]) if "joints3d_q05" in r.files else None
+        # The sampler's own diagnostics (MCMC), reported as the result file gives them.
+        mixing = (r["rhat"], r["ess_bulk"]) if "rhat" in r.files else None
     doc = json.loads(obs_path.read_text())
     camera = doc["camera"]
     frames = np.array([[[np.nan if v is None else v for v in kp] for kp in frame] for frame in doc["frames"]])
@@ -127,6 +129,11 @@ def score(truth_path: Path, result_path: Path, obs_path: Path) -> dict:
         lo, hi = bounds
         out["coverage_90"] = round(float(np.mean((lo <= true) & (true <= hi))), 3)
         out["interval_width_mm"] = round(1000.0 * float(np.mean(hi - lo)), 1)
+    if mixing is not None:
+        rhat, bulk = mixing
+        out["frames_rhat_above_1.1"] = int(np.sum(rhat > 1.1))
+        out["frames_ess_bulk_below_200"] = int(np.sum(bulk < 200))
+        out["ess_bulk_min"] = round(float(np.min(bulk)), 1)
     return out
 
 
@@ -183,7 +190,7 @@ def main(argv=None) -> int:
         rows = run(folder, config=args.config, backend=args.backend, priors=priors)
     titles = {"sgplvm": "SGPLVM q=2", "pca": "PCA q=2", "none": "no prior"}
     print(f"{args.backend}: MPJPE / root-relative / worst frame (mm); with intervals, coverage of [q05, q95] / width"
-          " (mm); image fit: median RMS residual, frames above 8.5 px")
+          " (mm); image fit: median RMS residual, frames above 8.5 px; MCMC: frames of R̂ > 1.1, smallest bulk ESS")
     print("| file | " + " | ".join(titles[p] for p in priors) + " |\n" + "|---" * (len(priors) + 1) + "|")
     for name in FILES:
         cells = [next(r for r in rows if r["file"] == name and r["prior"] == p) for p in priors]
@@ -199,7 +206,10 @@ def _cell(row: dict) -> str:
     text = f"{row['mpjpe_mm']:.0f} / {row['root_relative_mm']:.0f} / {row['worst_frame_mm']:.0f}"
     if "coverage_90" in row:
         text += f"; {row['coverage_90']:.2f} / {row['interval_width_mm']:.0f}"
-    return text + f"; {row['image_rms_px']:.1f} px, {row['image_misfit_frames']} misfit"
+    text += f"; {row['image_rms_px']:.1f} px, {row['image_misfit_frames']} misfit"
+    if "ess_bulk_min" in row:
+        text += f"; R̂ > 1.1 on {row['frames_rhat_above_1.1']}, bulk ESS min {row['ess_bulk_min']:.0f}"
+    return text
 
 
 if __name__ == "__main__":
