@@ -76,6 +76,7 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
     """Run the demo and write its report folder ``out``; return where the report is."""
     import numpy as np
 
+    from sgprob.inference.convergence import UNMIXED_RHAT
     from sgprob.models import save_model
     from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
     from sgprob.plots import plot_latent, plot_uncertainty
@@ -124,6 +125,9 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
             "seconds": time.perf_counter() - started, "frames_tracked": obs.n_frames,
             "image_rms_px_median": float(np.nanmedian(rms)),
             "image_misfit_frames": int(image_misfit(rms, float(result.extras["sigma_px"])).sum())}
+        if "rhat" in result.extras:
+            metrics[name] |= {"unmixed_frames": int(np.sum(result.extras["rhat"] > UNMIXED_RHAT)),
+                              "ess_bulk_min": float(np.min(result.extras["ess_bulk"]))}
         results[name] = result
 
     skeleton = priors["sgplvm"].skeleton
@@ -148,6 +152,8 @@ def _first_frames(truth, n: int):
 
 
 def _report_text(source: str, observations, settings: DemoSettings, metrics: dict) -> str:
+    from sgprob.inference.convergence import UNMIXED_RHAT
+
     lines = [
         "# sgprob demo",
         "",
@@ -169,6 +175,12 @@ def _report_text(source: str, observations, settings: DemoSettings, metrics: dic
             f"| {coverage} | {width} | {m['image_rms_px_median']:.1f}, {m['image_misfit_frames']} "
             f"| {m['seconds'] / m['frames_tracked']:.3f} |"
         )
+    for name, m in metrics.items():
+        if "unmixed_frames" in m:
+            sentence = (f"Sampler of the {name} run: R̂ > {UNMIXED_RHAT} on {m['unmixed_frames']} of "
+                        f"{m['frames_tracked']} frames, smallest bulk ESS {m['ess_bulk_min']:.0f} (its walkers "
+                        "compared with each other; docs/uncertainty.md, 'Comparing the walkers').")
+            lines += ["", sentence]
     lines += [
         "",
         "![latent space](latent.png)",

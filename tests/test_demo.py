@@ -29,6 +29,9 @@ def test_demo_without_data_uses_the_shipped_swing(tmp_path, capsys, monkeypatch)
     assert sorted(metrics["runs"]) == sorted(RUNS)
     for name in ("mcmc_sgplvm", "pf_sgplvm"):
         assert 0.0 <= metrics["runs"][name]["coverage_90"] <= 1.0
+    mcmc = metrics["runs"]["mcmc_sgplvm"]
+    assert 0 <= mcmc["unmixed_frames"] <= mcmc["frames_tracked"] and mcmc["ess_bulk_min"] > 0
+    assert "Sampler of the mcmc_sgplvm run: R̂ > 1.1 on" in (tmp_path / "report" / "report.md").read_text()
     # The learned prior beats the linear one on this swing as well.
     assert metrics["runs"]["map_sgplvm"]["mpjpe_mm"] < metrics["runs"]["map_pca"]["mpjpe_mm"]
     # Its own swing, seen with 3 px noise: the track fits the keypoints to about the noise on most frames.
