@@ -47,8 +47,8 @@ def correlated_gaussian(n: int, seed: int, cond: float = 1e3) -> GaussianLogDens
 def bench_mcmc(dims) -> None:
     print("\n## MCMC (emcee, default DEMove, stop at 50 tau with tau stable to 1 %) on correlated Gaussians "
           "(condition number 1e3)")
-    print(f"{'n':>4} {'walkers':>7} {'steps':>7} {'max tau':>8} {'min ESS':>8} {'accept':>6} {'max |z|':>7} "
-          f"{'wall s':>7} {'ms / eff. sample':>16}")
+    print(f"{'n':>4} {'walkers':>7} {'steps':>7} {'max tau':>8} {'min ESS':>8} {'bulk':>6} {'R-hat':>6} {'accept':>6} "
+          f"{'max |z|':>7} {'wall s':>7} {'ms / eff. sample':>16}")
     for n in dims:
         target = correlated_gaussian(n, seed=n)
         t0 = time.perf_counter()
@@ -56,7 +56,7 @@ def bench_mcmc(dims) -> None:
         wall = time.perf_counter() - t0
         z = np.abs(res.mean() - target.mean) / res.mcse()
         print(f"{n:>4} {res.state.n_walkers:>7} {res.n_steps:>7} {res.tau.max():>8.1f} {res.ess.min():>8.0f} "
-              f"{res.acceptance_fraction.mean():>6.2f} {z.max():>7.2f} {wall:>7.1f} "
+              f"{res.ess_bulk.min():>6.0f} {res.rhat.max():>6.3f} {res.acceptance_fraction.mean():>6.2f} {z.max():>7.2f} {wall:>7.1f} "
               f"{1e3 * wall / res.ess.min():>16.2f}{'' if res.converged else '  (not converged)'}")
 
 
