@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from sgprob.cli import main as sgprob
+from sgprob.inference.convergence import unmixed
 from sgprob.mocap import read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 
@@ -131,7 +132,7 @@ def score(truth_path: Path, result_path: Path, obs_path: Path) -> dict:
         out["interval_width_mm"] = round(1000.0 * float(np.mean(hi - lo)), 1)
     if mixing is not None:
         rhat, bulk = mixing
-        out["frames_rhat_above_1.1"] = int(np.sum(rhat > 1.1))
+        out["frames_rhat_above_1.1"] = int(unmixed(rhat).sum())
         out["frames_ess_bulk_below_200"] = int(np.sum(bulk < 200))
         out["ess_bulk_min"] = round(float(np.min(bulk)), 1)
     return out

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprob.inference import pose_mcmc as pm
-from sgprob.inference.convergence import UNMIXED_RHAT
+from sgprob.inference.convergence import unmixed
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
@@ -109,7 +109,7 @@ def summarise(result, truth) -> dict:
         "ess_bulk_min": {"median": float(np.median(ex["ess_bulk"])), "min": float(ex["ess_bulk"].min())},
         "ess_tail_min": {"median": float(np.median(ex["ess_tail"])), "min": float(ex["ess_tail"].min())},
         "rhat_max": {"median": float(np.median(ex["rhat"])), "max": float(ex["rhat"].max()),
-                     "frames_above_1.1": int(np.sum(ex["rhat"] > UNMIXED_RHAT))},
+                     "frames_above_1.1": int(unmixed(ex["rhat"]).sum())},
         "ess_bulk_of_converged_frames_min": float(ex["ess_bulk"][ex["converged"]].min()) if ex["converged"].any()
         else None,
         "acceptance": {"median": float(np.median(ex["acceptance"])), "min": float(ex["acceptance"].min())},
@@ -169,8 +169,7 @@ def part_sbc(args) -> dict:
                        "coverage_90_pooled_by_rhat": {
                            name: {"draws": int(sel.sum()),
                                   "coverage_90_pooled": float(cal.inside[sel].mean()) if sel.any() else None}
-                           for name, sel in (("rhat<=1.1", cal.rhat <= UNMIXED_RHAT),
-                                             ("rhat>1.1", cal.rhat > UNMIXED_RHAT))},
+                           for name, sel in (("rhat<=1.1", ~unmixed(cal.rhat)), ("rhat>1.1", unmixed(cal.rhat)))},
                        "sampling_s_per_draw": float(cal.runtime_s.mean()),
                        "converged_fraction": float(cal.converged.mean()),
                        # Acceptance and latent coverage near / away from the training latents (σ²(x) of the truth).

@@ -158,17 +158,18 @@ def cmd_track(args: argparse.Namespace) -> str:
 
 def _mixing_summary(rhat: np.ndarray, ess_bulk: np.ndarray) -> str:
     """The MCMC frames whose walkers disagree (R̂ above UNMIXED_RHAT) or give fewer than 200 effective samples."""
-    from sgprob.inference.convergence import UNMIXED_RHAT
+    from sgprob.inference.convergence import UNMIXED_RHAT, unmixed
 
-    return (f"; sampler: R̂ > {UNMIXED_RHAT} on {int(np.sum(rhat > UNMIXED_RHAT))} of {len(rhat)} frames, bulk "
+    return (f"; sampler: R̂ > {UNMIXED_RHAT} on {int(unmixed(rhat).sum())} of {len(rhat)} frames, bulk "
             f"ESS < 200 on {int(np.sum(ess_bulk < 200))} (min {np.nanmin(ess_bulk):.0f})" if len(rhat) else "")
 
 
 def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:
-    from sgprob.results import image_misfit, misfit_threshold
+    from sgprob.results import expected_image_fit, image_misfit, misfit_threshold
 
     misfit = image_misfit(rms_px, sigma_px)
-    text = (f"keypoints fitted to {np.nanmedian(rms_px):.1f} px RMS (median; {np.sqrt(2) * sigma_px:.1f} expected), "
+    text = (f"keypoints fitted to {np.nanmedian(rms_px):.1f} px RMS (median; {expected_image_fit(sigma_px):.1f} "
+            "expected), "
             if np.any(np.isfinite(rms_px)) else "no keypoint visible, ")
     text += f"{int(misfit.sum())} of {len(rms_px)} frames above {misfit_threshold(sigma_px):.1f} px"
     if misfit.mean() > 0.25:

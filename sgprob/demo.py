@@ -76,7 +76,7 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
     """Run the demo and write its report folder ``out``; return where the report is."""
     import numpy as np
 
-    from sgprob.inference.convergence import UNMIXED_RHAT
+    from sgprob.inference.convergence import unmixed
     from sgprob.models import save_model
     from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
     from sgprob.plots import plot_latent, plot_uncertainty
@@ -126,7 +126,7 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
             "image_rms_px_median": float(np.nanmedian(rms)),
             "image_misfit_frames": int(image_misfit(rms, float(result.extras["sigma_px"])).sum())}
         if "rhat" in result.extras:
-            metrics[name] |= {"unmixed_frames": int(np.sum(result.extras["rhat"] > UNMIXED_RHAT)),
+            metrics[name] |= {"unmixed_frames": int(unmixed(result.extras["rhat"]).sum()),
                               "ess_bulk_min": float(np.min(result.extras["ess_bulk"]))}
         results[name] = result
 

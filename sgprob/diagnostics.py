@@ -40,9 +40,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from sgprob.errors import InputError, SgprobError
-from sgprob.inference.convergence import UNMIXED_RHAT
+from sgprob.inference.convergence import unmixed
 from sgprob.plots import plot_uncertainty, result_arrays
-from sgprob.results import image_misfit, misfit_threshold
+from sgprob.results import expected_image_fit, image_misfit, misfit_threshold
 
 __all__ = ["diagnose", "main"]
 
@@ -165,7 +165,7 @@ def diagnose(result: Any, out: str | os.PathLike, truth: Any = None, *, frames: 
             missing.append(key)
     if "rhat" in stats:
         # Walkers that disagree (R̂ > 1.1): intervals less certain than they look.
-        summary["unmixed_frames"] = np.flatnonzero(np.nanmax(stats["rhat"], axis=1) > UNMIXED_RHAT).tolist()
+        summary["unmixed_frames"] = np.flatnonzero(unmixed(stats["rhat"])).tolist()
     if stats:
         fig, axes = plt.subplots(len(stats), 1, figsize=(8, 2.3 * len(stats)), sharex=True, squeeze=False)
         for ax, (key, v) in zip(axes[:, 0], stats.items()):
@@ -332,7 +332,7 @@ def _image_fit_panel(rms: np.ndarray, sigma_px: float, summary: dict, out: Path,
                                "fraction": float(misfit.mean()) if len(rms) else 0.0}
     fig, ax = plt.subplots(figsize=(8, 2.6))
     ax.plot(rms, lw=1.2, label="RMS residual of the point estimate")
-    ax.axhline(np.sqrt(2.0) * sigma_px, color="k", ls=":", lw=0.8, label="√2 σ_e (the truth, on average)")
+    ax.axhline(expected_image_fit(sigma_px), color="k", ls=":", lw=0.8, label="√2 σ_e (the truth, on average)")
     ax.axhline(threshold, color="r", ls="--", lw=0.8, label=f"misfit threshold ({threshold:.1f} px)")
     ax.set_xlabel("frame")
     ax.set_ylabel("px")

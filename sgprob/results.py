@@ -23,8 +23,8 @@ import numpy as np
 
 from .errors import FormatError, InputError
 
-__all__ = ["MISFIT_FACTOR", "RESULT_FORMAT", "TrackingResult", "evaluate", "image_fit", "image_misfit",
-           "load_result", "misfit_threshold"]
+__all__ = ["MISFIT_FACTOR", "RESULT_FORMAT", "TrackingResult", "evaluate", "expected_image_fit", "image_fit",
+           "image_misfit", "load_result", "misfit_threshold"]
 
 RESULT_FORMAT = "sgprob-result/1"
 # A frame's keypoints are "misfit" when their RMS residual exceeds this many times √2 σ_e, the RMS that the
@@ -315,9 +315,14 @@ def image_fit(result: TrackingResult, observations) -> np.ndarray:
     return np.where((counts > 0) & np.all(finite | ~visible, axis=1), rms, np.nan)
 
 
+def expected_image_fit(sigma_px: float) -> float:
+    """The :func:`image_fit` (px) the likelihood's own noise gives at the true pose, on average: ``√2 · sigma_px``."""
+    return np.sqrt(2.0) * float(sigma_px)
+
+
 def misfit_threshold(sigma_px: float) -> float:
-    """The :func:`image_fit` (px) above which a frame is a misfit: ``MISFIT_FACTOR · √2 · sigma_px``."""
-    return MISFIT_FACTOR * np.sqrt(2.0) * float(sigma_px)
+    """The :func:`image_fit` (px) above which a frame is a misfit: ``MISFIT_FACTOR`` times :func:`expected_image_fit`."""
+    return MISFIT_FACTOR * expected_image_fit(sigma_px)
 
 
 def image_misfit(rms_px, sigma_px: float) -> np.ndarray:

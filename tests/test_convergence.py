@@ -87,3 +87,10 @@ def test_ranks_average_ties_and_summary_is_the_three():
     np.testing.assert_array_equal(both["rhat"], convergence.split_rhat(chains))
     np.testing.assert_array_equal(both["ess_bulk"], convergence.ess_bulk(chains))
     np.testing.assert_array_equal(both["ess_tail"], convergence.ess_tail(chains))
+
+
+def test_unmixed_flags_frames_above_the_threshold():
+    per_frame = np.array([1.01, 1.3, np.nan, 1.1])
+    np.testing.assert_array_equal(convergence.unmixed(per_frame), [False, True, False, False])
+    per_dimension = np.array([[1.0, 1.02], [1.0, 1.2], [np.nan, np.nan]])
+    np.testing.assert_array_equal(convergence.unmixed(per_dimension), [False, True, False])

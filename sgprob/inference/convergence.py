@@ -28,6 +28,13 @@ from sgprob.errors import InputError
 UNMIXED_RHAT = 1.1
 
 
+def unmixed(rhat) -> np.ndarray:
+    """``(T,)`` bool: the frames whose R̂ - ``(T,)``, or ``(T, n)`` per dimension, the largest counted - exceeds
+    :data:`UNMIXED_RHAT` (NaN: not flagged)."""
+    r = np.nan_to_num(np.asarray(rhat, dtype=float), nan=0.0)
+    return (r.reshape(len(r), -1).max(axis=1) if r.ndim > 1 else r) > UNMIXED_RHAT
+
+
 def _check(chains) -> np.ndarray:
     """``chains (M, N, n)`` validated, as a contiguous ``(n, M, N)`` array: every reduction below runs along
     the draws of one dimension, which this layout keeps contiguous in memory."""

@@ -443,8 +443,9 @@ def run(
         burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
         limit = max_steps + int(max_extra_steps)
         while min_ess > 0 and sampler.iteration < limit:
+            draws = _diagnostic_draws(_retained(sampler, burn, thin))
             # (Fewer than 4 draws per walker have no bulk ESS: count it as none.)
-            bulk = np.nan_to_num(_between_walkers(_retained(sampler, burn, thin))["ess_bulk"], nan=0.0)
+            bulk = convergence.ess_bulk(draws) if draws.shape[1] >= 4 else np.zeros(draws.shape[-1])
             smallest = min(np.min(ess), np.min(bulk))
             if smallest >= min_ess:
                 break
@@ -493,14 +494,20 @@ def _retained(sampler, burn: int, thin: int) -> np.ndarray:
 _DIAGNOSTIC_DRAWS = 100
 
 
+def _diagnostic_draws(chain: np.ndarray) -> np.ndarray:
+    """At most ``_DIAGNOSTIC_DRAWS`` of ``chain (W, S_w, n)``'s draws per walker, evenly spaced: the convergence
+    diagnostics' cost grows with the draws (~0.1 s for 300 per walker of 68 dimensions, a sixth of a quick
+    frame's sampling), and a sub-sample's ESS can only be smaller."""
+    return chain[:, ::math.ceil(chain.shape[1] / _DIAGNOSTIC_DRAWS)] if chain.shape[1] else chain
+
+
 def _between_walkers(chain: np.ndarray) -> dict:
-    """R̂ and bulk / tail ESS of ``chain (W, S_w, n)`` (NaN when S_w < 4: too few draws to split), on at most
-    ``_DIAGNOSTIC_DRAWS`` draws per walker, evenly spaced: their cost grows with the draws (~0.1 s for 300 per
-    walker of 68 dimensions, a sixth of a quick frame's sampling), and a sub-sample's ESS can only be smaller."""
+    """R̂ and bulk / tail ESS of ``chain (W, S_w, n)``'s :func:`_diagnostic_draws` (NaN when S_w < 4: too few
+    draws to split)."""
     if chain.shape[1] < 4:
         nan = np.full(chain.shape[-1], np.nan)
         return {"rhat": nan, "ess_bulk": nan.copy(), "ess_tail": nan.copy()}
-    return convergence.summary(chain[:, ::math.ceil(chain.shape[1] / _DIAGNOSTIC_DRAWS)])
+    return convergence.summary(_diagnostic_draws(chain))
 
 
 def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:
