@@ -17,6 +17,7 @@ Run (2 cores, a few minutes per scenario)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_tracking.py --out bench.json
     python benchmarks/bench_tracking.py --scenarios golf-offset,walk-02-side --priors sgplvm3,pca3
+    python benchmarks/bench_tracking.py --priors sgplvm --baseline '{"join_nats": 0}' --repeats 5   # paired timing
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -119,7 +120,25 @@ def make_camera(motion: Motion, view, frames):
     return Camera.preset("face", positions, motion.skeleton, azimuth_deg=float(view))
 
 
-def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=print) -> list[dict]:
+def _timed_tracks(bundle, obs, use_prior: bool, configs, repeats: int):
+    """Track ``obs`` with each of ``configs``, the configs alternating, ``repeats`` times -> the first result of
+    each config and its median wall time (s): alternating keeps a slow period of the machine from falling on
+    one config only."""
+    results, walls = [None] * len(configs), [[] for _ in configs]
+    for _ in range(repeats):
+        for i, config in enumerate(configs):
+            started = time.perf_counter()
+            result = map_backend.track(bundle, obs, use_prior=use_prior, config=config)
+            walls[i].append(time.perf_counter() - started)
+            if results[i] is None:
+                results[i] = result
+    return results, [float(np.median(w)) for w in walls]
+
+
+def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=print,
+        baseline: map_backend.MapConfig | None = None, repeats: int = 1) -> list[dict]:
+    """One row per scenario and prior; with a ``baseline`` config, each track is timed against it in the same
+    process (``repeats`` alternating runs of each, medians) and the row adds its frames/s and evaluations."""
     rows = []
     for name, bundles, motion, keypoints, view, frames in scenarios:
         idx = np.arange(motion.n_frames)[slice(frames["start"], frames["stop"], frames["step"])]
@@ -128,9 +147,9 @@ def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=prin
         for kind in kinds:
             # Without a prior the bundle still supplies the skeleton, layout and initial poses.
             bundle = bundles[kind] if kind != "none" else next(iter(bundles.values()))
-            started = time.perf_counter()
-            result = map_backend.track(bundle, obs, use_prior=kind != "none", config=config)
-            wall = time.perf_counter() - started
+            configs = [config] if baseline is None else [config, baseline]
+            (result, *reference), (wall, *reference_wall) = _timed_tracks(bundle, obs, kind != "none", configs,
+                                                                          repeats)
             m = evaluate(truth, result)
             # The root's error in camera coordinates: depth (along the optical axis, + = too far) and sideways.
             true_root = truth.joints3d[:, list(truth.joint_names).index(result.joint_names[0])]
@@ -156,17 +175,30 @@ def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=prin
                 "frames_per_s_t2": round(len(runtime) / float(runtime.sum()), 2),
                 "wide_search_frames": len(result.extras["wide_frames"]),
             })
+            if reference:
+                row.update({
+                    "baseline_mpjpe_mm": round(evaluate(truth, reference[0])["mpjpe_mm"], 1),
+                    "baseline_frames_per_s": round(obs.uv.shape[0] / reference_wall[0], 2),
+                    "baseline_evaluations_per_frame": round(float(reference[0].extras["n_evaluations"])
+                                                            / obs.uv.shape[0], 1),
+                    "speedup": round(reference_wall[0] / wall, 3),
+                })
             rows.append(row)
             log(json.dumps(row))
     return rows
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| scenario | prior | MPJPE (mm) | root-rel. (mm) | worst frame (mm) | frames/s |",
-             "|---|---|---|---|---|---|"]
+    paired = bool(rows) and "speedup" in rows[0]
+    extra = " baseline frames/s | speed-up |" if paired else ""
+    lines = ["| scenario | prior | MPJPE (mm) | root-rel. (mm) | worst frame (mm) | frames/s |" + extra,
+             "|---|---|---|---|---|---|" + ("---|---|" if paired else "")]
     for r in rows:
-        lines.append(f"| {r['scenario']} | {r['prior']} | {r['mpjpe_mm']:.0f} | {r['root_relative_mpjpe_mm']:.0f} | "
-                     f"{r['worst_frame_mpjpe_mm']:.0f} (#{r['worst_frame']}) | {r['frames_per_s']:.1f} |")
+        line = (f"| {r['scenario']} | {r['prior']} | {r['mpjpe_mm']:.0f} | {r['root_relative_mpjpe_mm']:.0f} | "
+                f"{r['worst_frame_mpjpe_mm']:.0f} (#{r['worst_frame']}) | {r['frames_per_s']:.1f} |")
+        if paired:
+            line += f" {r['baseline_frames_per_s']:.1f} | {r['speedup']:.2f} |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -182,6 +214,9 @@ def main(argv=None) -> int:
                         help="walk trials of cmu35WalkJog.mat to track (e.g. 35_04,35_06 for trials not used to choose defaults)")
     parser.add_argument("--active-set", type=int, default=None,
                         help="active points of the SGPLVM priors (default: every training pose, as sgprob train)")
+    parser.add_argument("--baseline", help="JSON overrides of MapConfig fields for a baseline timed against --config "
+                                           "in the same process (rows add its frames/s and the speed-up)")
+    parser.add_argument("--repeats", type=int, default=1, help="timed runs of each track (median)")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
     args = parser.parse_args(argv)
     kinds = [k for k in args.priors.split(",") if k]
@@ -189,6 +224,9 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown priors {unknown}; choose from {PRIORS}")
     config = backend_config("map", args.config)
+    baseline = backend_config("map", args.baseline) if args.baseline is not None else None
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
     wanted = args.scenarios.split(",")
     train_kinds = [k for k in kinds if k != "none"] or ["pca2"]
 
@@ -199,14 +237,17 @@ def main(argv=None) -> int:
 
     rows = []
     if wanted == ["all"] or any(w.startswith("golf") for w in wanted):
-        rows += run(selected(golf_scenarios(train_kinds, args.active_set)), kinds, config, args.seed)
+        rows += run(selected(golf_scenarios(train_kinds, args.active_set)), kinds, config, args.seed,
+                    baseline=baseline, repeats=args.repeats)
     if wanted == ["all"] or any(w.startswith("walk") for w in wanted):
         trials = tuple(t for t in args.walk_trials.split(",") if t)
         rows += run(selected(walk_scenarios(train_kinds, args.walk_poses, trials, args.active_set)), kinds, config,
-                    args.seed)
+                    args.seed, baseline=baseline, repeats=args.repeats)
     print(markdown(rows))
     if args.out:
-        args.out.write_text(json.dumps({"config": json.loads(args.config), "walk_poses": args.walk_poses,
+        args.out.write_text(json.dumps({"config": json.loads(args.config),
+                                        "baseline": None if args.baseline is None else json.loads(args.baseline),
+                                        "repeats": args.repeats, "walk_poses": args.walk_poses,
                                         "active_set": args.active_set, "rows": rows}, indent=1))
     return 0
 

@@ -201,13 +201,44 @@ def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, wal
     assert wide.estimate.log_posterior >= quick.estimate.log_posterior - 1e-9
     assert quick.reference_logp is not None
     # The wide search keeps the best end point of the local searches from the n_starts best-ranked starts,
-    # the first of which the local search has already run.
-    wide_model = replace(model, config=replace(FAST, n_starts=3))
+    # the first of which the local search has already run (each to its end: no search joins another's mode).
+    wide_model = replace(model, config=replace(FAST, n_starts=3, join_nats=0.0))
     ranked = np.array([start, state.history[-1], state.history[-2], start])
     ends = [map_backend._local_search(wide_model, posterior, r) for r in ranked[:3]]
     best, best_value, n = map_backend._best_of(wide_model, posterior, ranked[1:3], best=ends[0][:2])
     assert best_value == max(e[1] for e in ends) and best_value == pytest.approx(posterior.logp(best))
     assert n == ends[1][2] + ends[2][2]
+
+
+def test_a_search_that_joins_a_known_mode_stops_there(walk, walk_obs):
+    """A search given an end point it is heading for stops early, below it; one that is not near it, or above
+    it, runs to its own end. In a track, the searches of frames 0 and 1 then cost fewer evaluations and end
+    where they did (the end points a joined search would have reached are within the local tolerance)."""
+    bundle, _ = walk
+    obs, _ = walk_obs
+    state = map_backend.init(bundle, obs, config=FAST)
+    for t in range(3):
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+    model = state.model
+    posterior = map_backend.frame_posterior(model, obs.uv[3], obs.confidence[3], state.history)
+    start = posterior.components[-1].mean_theta.copy()
+    start[model.params.slices["x"]] = state.history[-1][model.params.slices["x"]]
+    known_theta, known_value, _ = map_backend._local_search(model, posterior, start)
+    other = start + 0.02 * np.random.default_rng(0).standard_normal(start.shape)
+    full = map_backend._local_search(model, posterior, other)
+    assert abs(full[1] - known_value) < 0.1           # the same mode
+    joined = map_backend._local_search(model, posterior, other, (known_theta, known_value))
+    assert joined[2] < full[2] and joined[1] < known_value
+    for known in ((known_theta + 1.0, known_value + 100.0),      # far away
+                  (known_theta, posterior.logp(other) - 1.0)):  # below every point of the search
+        not_joined = map_backend._local_search(model, posterior, other, known)
+        np.testing.assert_array_equal(not_joined[0], full[0])
+    never = replace(FAST, join_nats=0.0)
+    exhaustive, joining = (map_backend.track(bundle, obs, config=c) for c in (never, FAST))
+    assert joining.extras["n_evaluations"] < exhaustive.extras["n_evaluations"]
+    np.testing.assert_allclose(joining.joints3d, exhaustive.joints3d, atol=0.01)
+    with pytest.raises(InputError, match="join_nats"):
+        replace(FAST, join_nats=-1.0)
 
 
 def test_root_fits_place_every_training_pose_at_its_best_root(walk, walk_obs):

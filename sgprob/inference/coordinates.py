@@ -25,14 +25,9 @@ class DeltaCoordinates:
         self._y = params.slices["y"]
         self._x = params.slices["x"]
 
-    def _predict(self, x):
-        mean, var, dmean, dvar = self.prior.predict_grad(x)
-        sd = np.sqrt(var)
-        return mean, sd[..., None] / self.prior.W, dmean, dvar / (2 * sd[..., None])
-
     def theta_and_variance(self, phi) -> tuple[np.ndarray, np.ndarray]:
-        """θ ``(…, dim)`` of φ and σ²(x) ``(…,)``, from ``prior.predict`` alone (:meth:`to_theta` also computes
-        the derivatives that :meth:`vjp` needs): the map of the batched densities."""
+        """θ ``(…, dim)`` of φ and σ²(x) ``(…,)``, from ``prior.predict`` alone (no derivatives, which only
+        :meth:`vjp` needs): the map of the batched densities."""
         phi = np.asarray(phi, dtype=float)
         mean, var = self.prior.predict(phi[..., self._x])
         theta = phi.copy()
@@ -40,24 +35,22 @@ class DeltaCoordinates:
         return theta, var
 
     def to_theta(self, phi):
-        phi = np.asarray(phi, dtype=float)
-        mean, s, _, _ = self._predict(phi[..., self._x])
-        theta = phi.copy()
-        theta[..., self._y] = mean + s * phi[..., self._y]
-        return theta
+        return self.theta_and_variance(phi)[0]
 
     def to_phi(self, theta):
         theta = np.asarray(theta, dtype=float)
-        mean, s, _, _ = self._predict(theta[..., self._x])
+        mean, var = self.prior.predict(theta[..., self._x])
         phi = theta.copy()
-        phi[..., self._y] = (theta[..., self._y] - mean) / s
+        phi[..., self._y] = (theta[..., self._y] - mean) * (self.prior.W / np.sqrt(var)[..., None])
         return phi
 
     def vjp(self, phi, g):
         """``(dθ/dφ)ᵀ g`` at φ ``(dim,)``: the gradient in φ of a function with θ-gradient g."""
         x = phi[self._x]
         delta = phi[self._y]
-        _, s, dmean, dsd = self._predict(x)
+        _, var, dmean, dvar = self.prior.predict_grad(x)
+        sd = np.sqrt(var)
+        s, dsd = sd / self.prior.W, dvar / (2 * sd)
         gy = g[self._y]
         out = g.copy()
         out[self._y] = s * gy

@@ -45,6 +45,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 from scipy.optimize import minimize
 
 from sgprob.blas import single_blas_thread
@@ -100,6 +101,10 @@ class MapConfig:
         root-only fits of frames 0 and 1.
     local_maxiter, local_tol, local_damping: Levenberg-Marquardt steps of the local search, its stopping
         gain (nats predicted by the quadratic model) and its initial damping λ (relative to diag(H)).
+    join_nats: a search from a further start (the wide search's, and those of frames 0 and 1) stops once it is
+        below the best end point found so far and within ``join_nats`` of it by its quadratic model
+        (``½ δᵀHδ``, δ the step to that point): it has joined that point's mode. 0 runs every search to the
+        end (docs/tracking.md, "Searches that join a known mode").
     doubt_margin, reference_decay: the wide search runs when the local search ends more than
         ``doubt_margin`` nats below the reference, an exponential moving average (weight
         ``reference_decay`` on the past) of the tracked frames' log posteriors.
@@ -129,6 +134,7 @@ class MapConfig:
     local_maxiter: int = 50
     local_tol: float = 0.02
     local_damping: float = 0.03
+    join_nats: float = 5.0
     doubt_margin: float = 20.0
     reference_decay: float = 0.8
     history: str = "map"
@@ -140,6 +146,8 @@ class MapConfig:
             raise InputError(f"exemplar_drift must be true, false or 'phase', got {self.exemplar_drift!r}")
         if self.rotation_df is not None and not (np.isfinite(self.rotation_df) and self.rotation_df > 0):
             raise InputError(f"rotation_df must be positive or null, got {self.rotation_df!r}")
+        if not self.join_nats >= 0:
+            raise InputError(f"join_nats must be a number >= 0, got {self.join_nats!r}")
 
 
 @dataclass
@@ -370,7 +378,8 @@ def laplace_state_moments(posterior: FramePosterior, theta, n: int) -> tuple[np.
     return np.asarray(theta[:n], dtype=float), 0.5 * (cov + cov.T)
 
 
-def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray,
+                  known: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, float, int]:
     """Levenberg-Marquardt from θ0 on the frame posterior, in θ -> ``(θ, logp(θ), evaluations)``.
 
     ``posterior.logp_grad_and_curvature`` gives logp, its gradient and the Gauss-Newton curvature H
@@ -382,6 +391,9 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
     in θ, where an evaluation is cheapest. It stops when the quadratic model promises less than ``local_tol`` nats (the
     posterior's width is ~1 nat per direction), or after ``local_maxiter`` steps. How ``local_damping``
     and ``local_tol`` were chosen: docs/tracking.md, "Fourth speed pass".
+
+    ``known = (θ*, logp(θ*))``, an end point already found, ends the search early once it has joined θ*'s
+    mode (``MapConfig.join_nats``); the point returned is then below θ*, which the caller keeps.
     """
     cfg = model.config
     theta = np.asarray(theta0, dtype=float)
@@ -394,7 +406,12 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
         # The relative floor keeps diag(H) + λ positive where a block (e.g. an unseen angle) has no curvature.
         damped = curv.copy()
         damped.flat[:: len(d) + 1] += lam * (d + 1e-9 * (1.0 + d.max()))
-        step = np.linalg.solve(damped, grad)
+        # Cholesky (LAPACK posv): half the time of a general solve; H is positive semi-definite, so the damped
+        # matrix is positive definite unless round-off says otherwise, which more damping cures.
+        _, step, info = dposv(damped, grad)
+        if info:
+            lam, nu = lam * nu, 2 * nu
+            continue
         predicted = grad @ step - 0.5 * step @ curv @ step
         if predicted < cfg.local_tol:
             break
@@ -406,17 +423,23 @@ def _local_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray
             theta, value, grad, curv = trial, t_value, t_grad, t_curv
             lam *= max(1 / 3, 1 - (2 * gain / predicted - 1) ** 3)
             nu = 2.0
+            if known is not None and value < known[1]:
+                apart = known[0] - theta
+                if 0.5 * apart @ curv @ apart < cfg.join_nats:
+                    break
         else:
             lam, nu = lam * nu, 2 * nu
     return theta, float(value), evals
 
 
-def _lbfgs_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray) -> tuple[np.ndarray, float, int]:
+def _lbfgs_search(model: MapModel, posterior: FramePosterior, theta0: np.ndarray,
+                  known: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, float, int]:
     """L-BFGS (``maxiter`` iterations) from θ0 -> ``(θ, logp(θ), evaluations)``: the search of every frame
     without a prior. (With Levenberg-Marquardt instead, the no-prior baseline's answers change both ways,
     golf-offset 309 -> 382 mm, walk-03-side 553 -> 432 mm; the baseline is kept as it was measured.)
     Non-finite values (a joint crossing the camera plane) are reported to L-BFGS as a very poor point
-    so the line search backs off instead of aborting.
+    so the line search backs off instead of aborting. ``known`` is accepted for the searches' common
+    signature (:func:`_best_of`) and not used: L-BFGS runs to its end, as the baseline was measured.
     """
     count = [0]
 
@@ -441,14 +464,16 @@ def _best_of(model: MapModel, posterior: FramePosterior, starts: np.ndarray, sea
     The wide search is the local search from the next best-ranked starts, ``ranked[1:n_starts]``, against
     the local search's own result: diverse starts are what recovers a doubtful frame, not a relaxed
     prior (an L-BFGS stage at prior weight 0.1 before each of these searches, the previous wide search,
-    reached the same end points at 2-4x the evaluations: docs/tracking.md, "Third speed pass").
+    reached the same end points at 2-4x the evaluations: docs/tracking.md, "Third speed pass"). Each
+    search is given the best end point so far, so that it can stop once it has joined that point's mode.
     """
     best_theta, best_value = best if best is not None else (starts[0], -np.inf)
     if not np.isfinite(best_value):
         best_value = -np.inf
     evals = 0
     for start in starts:
-        theta, value, n = search(model, posterior, start)
+        known = (best_theta, best_value) if np.isfinite(best_value) else None
+        theta, value, n = search(model, posterior, start, known)
         evals += n
         if value > best_value:
             best_theta, best_value = theta, value

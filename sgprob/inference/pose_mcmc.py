@@ -274,7 +274,7 @@ class _DeltaDensity(Reparametrized):
     """
 
     def __init__(self, posterior: FramePosterior, pose_prior: PosePrior, coords: DeltaCoordinates, ladj, grad_ladj):
-        super().__init__(posterior, lambda phi: coords.theta_and_variance(phi)[0], coords.to_phi, ladj,
+        super().__init__(posterior, coords.to_theta, coords.to_phi, ladj,
                          vjp=coords.vjp, grad_log_abs_det_jac=grad_ladj)
         self._coords = coords
         self._log_w = float(np.sum(np.log(pose_prior.prior.W)))
@@ -317,7 +317,7 @@ def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
     pose_priors = [c for c in getattr(posterior, "components", ()) if isinstance(c, PosePrior)]
     if isinstance(posterior, FramePosterior) and len(pose_priors) == 1 and pose_priors[0].prior is prior:
         return _DeltaDensity(posterior, pose_priors[0], coords, ladj, grad_ladj)
-    return Reparametrized(posterior, lambda phi: coords.theta_and_variance(phi)[0], coords.to_phi, ladj,
+    return Reparametrized(posterior, coords.to_theta, coords.to_phi, ladj,
                           vjp=coords.vjp, grad_log_abs_det_jac=grad_ladj)
 
 

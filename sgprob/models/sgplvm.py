@@ -359,8 +359,10 @@ class SGPLVM(LatentPrior):
 
     def _dmean_dx_from(self, x, k):
         dk = -self.gamma * (x[:, None, :] - self._XA[None]) * k[..., None]  # (B, M, q)
-        dmean = np.einsum("bmq,md->bdq", dk, self._KinvY)
-        dvar = -2.0 * np.einsum("bm,bmq->bq", k @ self._Kinv, dk)
+        # One (B q, M) x (M, D) product instead of einsum, which took 4x as long at B = 1 and 27-50x at B = 16-1000.
+        B, M, q = dk.shape
+        dmean = (np.swapaxes(dk, 1, 2).reshape(B * q, M) @ self._KinvY).reshape(B, q, -1).transpose(0, 2, 1)
+        dvar = -2.0 * ((k @ self._Kinv)[:, None, :] @ dk)[:, 0]
         return dmean, dvar
 
     # -- serialisation -------------------------------------------------------------------
