@@ -241,6 +241,25 @@ def test_a_search_that_joins_a_known_mode_stops_there(walk, walk_obs):
         replace(FAST, join_nats=-1.0)
 
 
+def test_local_search_takes_no_step_where_the_damped_curvature_is_not_positive_definite(walk, walk_obs):
+    """The Cholesky solve of the damped Gauss-Newton system fails on an indefinite curvature (which a
+    Gauss-Newton curvature never is, but round-off could make it): more damping, and no step, not a crash."""
+    bundle, _ = walk
+    obs, _ = walk_obs
+    model = map_backend.init(bundle, obs, config=FAST).model
+    evaluated = []
+
+    class Indefinite:
+        def logp_grad_and_curvature(self, theta):
+            evaluated.append(theta)
+            return 0.0, np.ones(len(theta)), -np.eye(len(theta))
+
+    start = np.zeros(model.params.size)
+    theta, value, evals = map_backend._local_search(model, Indefinite(), start)
+    np.testing.assert_array_equal(theta, start)
+    assert value == 0.0 and evals == 1 and len(evaluated) == 1
+
+
 def test_root_fits_place_every_training_pose_at_its_best_root(walk, walk_obs):
     """Frame 0's root-only fits (PnP from the init root): each training pose ends at a stationary point of
     the image term in G - the Gauss-Newton decrement is ~0 - and most gain over the start; y and x are kept."""

@@ -20,7 +20,8 @@ The frame posterior (eqs. 8-12) is ``ReprojectionLikelihood + PosePrior + Second
    posterior (its terms are sums of squares, plus the prior's ``ln σ²``), ~5-15 evaluations;
 4. **doubt test**: if that ends more than ``doubt_margin`` nats below the running reference (a moving
    average of the previous frames' log posteriors), the **wide search** runs: the local search from
-   each of the next best-ranked starts (``n_starts`` in all), and the best end point is kept.
+   each of the next best-ranked starts (``n_starts`` in all), and the best end point is kept. A search
+   stops early once it has joined the mode of the best end point so far (``join_nats``).
 
 On the benchmark the local search ends where the wide search does on every frame that passes the
 test; the wide search matters in the fast golf downswing, where the constant-velocity prediction is
