@@ -374,3 +374,23 @@ def test_too_short_a_retained_chain_gives_nan_diagnostics():
     target = correlated_gaussian(2, seed=4)
     res = mcmc.run(mcmc.init(target, target.mean, rng=1), target, min_steps=2, max_steps=2)
     assert res.chain.shape[1] < 4 and np.all(np.isnan(res.rhat)) and np.all(np.isnan(res.ess_bulk))
+
+
+def test_doubling_backend_stores_what_emcee_stores():
+    """The backend that doubles its storage (instead of emcee's growth by each call's length) holds the same
+    chain, log densities and acceptances after many short calls, and at most about twice the steps run."""
+    density = correlated_gaussian(3, seed=4)
+    start = np.random.default_rng(0).standard_normal((8, 3))
+    samplers = []
+    for backend in (None, mcmc._DoublingBackend()):
+        sampler = mcmc._Sampler(8, 3, density.logp_batch, vectorize=True, backend=backend)
+        sampler.random_state = np.random.RandomState(7).get_state()
+        state = start
+        for chunk in (5, 1, 30, 7, 100, 3):
+            state = sampler.run_mcmc(state, chunk, skip_initial_state_check=True)
+        samplers.append(sampler)
+    emcee_default, doubling = samplers
+    np.testing.assert_array_equal(doubling.get_chain(), emcee_default.get_chain())
+    np.testing.assert_array_equal(doubling.get_log_prob(), emcee_default.get_log_prob())
+    np.testing.assert_array_equal(doubling.acceptance_fraction, emcee_default.acceptance_fraction)
+    assert doubling.iteration == 146 and len(doubling.backend.chain) <= 2 * 146 + 100

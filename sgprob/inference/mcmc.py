@@ -295,6 +295,19 @@ def init_at(density: LogDensity, coords, rng=None) -> EnsembleState:
     return EnsembleState(coords, log_prob, _seed_random_state(np.random.default_rng(rng)))
 
 
+class _DoublingBackend(emcee.backends.Backend):
+    """emcee's in-memory backend with storage that at least doubles when it grows.
+
+    emcee grows its arrays by the length of each ``run_mcmc`` call, copying the whole chain every time; over
+    :func:`run`'s chunks of ``check_every`` steps that was ~0.1 s of a 5000-step frame's 2.3 s. What is stored,
+    and so every result, is the same: emcee reads the arrays only up to ``iteration``.
+    """
+
+    def grow(self, ngrow, blobs):
+        if ngrow > len(self.chain) - self.iteration:
+            super().grow(max(ngrow, self.iteration), blobs)
+
+
 class _Sampler(emcee.EnsembleSampler):
     """emcee's sampler without a copy of its RNG's whole state after every step.
 
@@ -340,8 +353,8 @@ def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> _Sa
         raise InputError(f"state has dimension {state.dim} but density.dim is {n}")
     moves = default_moves() if moves is None else moves
     if pool is None:
-        return _Sampler(state.n_walkers, n, density.logp_batch, moves=moves, vectorize=True)
-    return _Sampler(state.n_walkers, n, density.logp, moves=moves, pool=pool)
+        return _Sampler(state.n_walkers, n, density.logp_batch, moves=moves, vectorize=True, backend=_DoublingBackend())
+    return _Sampler(state.n_walkers, n, density.logp, moves=moves, pool=pool, backend=_DoublingBackend())
 
 
 def step(
@@ -417,7 +430,8 @@ def run(
     converged = False
     start = state._emcee_state()
     try:
-        # Chunks keep emcee's storage at the steps actually run (it preallocates a whole call's length).
+        # Chunks keep emcee's storage near the steps actually run (it preallocates a whole call's length; the
+        # _DoublingBackend at most doubles it).
         next_check = min_steps
         while sampler.iteration < max_steps:
             chunk = min(next_check, max_steps) - sampler.iteration
