@@ -122,8 +122,8 @@ def make_camera(motion: Motion, view, frames):
 
 def _timed_tracks(bundle, obs, use_prior: bool, configs, repeats: int):
     """Track ``obs`` with each of ``configs``, the configs alternating, ``repeats`` times -> the first result of
-    each config and its median wall time (s): alternating keeps a slow period of the machine from falling on
-    one config only."""
+    each config (the rows' per-frame times are that run's) and its median wall time (s): alternating keeps a slow
+    period of the machine from falling on one config only."""
     results, walls = [None] * len(configs), [[] for _ in configs]
     for _ in range(repeats):
         for i, config in enumerate(configs):
