@@ -95,6 +95,9 @@ def summarise(result, truth) -> dict:
         "map_s_per_frame": float(np.mean(ex["map_runtime_s"])),
         "sampling_s_per_frame": {"mean": float(sampling.mean()), "median": float(np.median(sampling)),
                                  "max": float(sampling.max())},
+        # Which frames miss the target's 2 s, slowest first, with their steps: (frame, s, steps).
+        "frames_over_2s": [(int(t), round(float(sampling[t]), 2), int(ex["n_steps"][t]))
+                           for t in np.argsort(-sampling) if sampling[t] > 2.0],
         # The target, frame by frame: >= 200 effective samples in <= 2 s. The samples counted by the
         # bulk ESS, which compares the walkers (the τ-based "ess" is optimistic on chains shorter than 50 τ);
         # "_tau_ess" is the count of the earlier docs rows, "_tail" also asks it of the tail ESS.
