@@ -174,16 +174,23 @@ def test_without_init_the_root_is_placed_from_the_image(walk, walk_obs):
     assert placed < given + 10.0, (placed, given)
 
 
-def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, walk_obs):
-    bundle, _ = walk
-    obs, _ = walk_obs
+def _frame_3_search(bundle, obs):
+    """The tracker's state after frames 0-2 of ``obs``, frame 3's posterior and a start for a search on it: the
+    dynamics' prediction with the latent of frame 2 -> ``(state, posterior, start)``."""
     state = map_backend.init(bundle, obs, config=FAST)
     for t in range(3):
         state = map_backend.step(state, obs.uv[t], obs.confidence[t])
-    model = state.model
-    posterior = map_backend.frame_posterior(model, obs.uv[3], obs.confidence[3], state.history)
+    posterior = map_backend.frame_posterior(state.model, obs.uv[3], obs.confidence[3], state.history)
     start = posterior.components[-1].mean_theta.copy()
-    start[model.params.slices["x"]] = state.history[-1][model.params.slices["x"]]
+    start[state.model.params.slices["x"]] = state.history[-1][state.model.params.slices["x"]]
+    return state, posterior, start
+
+
+def test_local_search_reaches_the_lbfgs_mode_and_the_doubt_test_widens(walk, walk_obs):
+    bundle, _ = walk
+    obs, _ = walk_obs
+    state, posterior, start = _frame_3_search(bundle, obs)
+    model = state.model
     theta, value, evals = map_backend._local_search(model, posterior, start)
     assert value == pytest.approx(posterior.logp(theta)) and value > posterior.logp(start)
     # Levenberg-Marquardt stops at a stationary point: the gradient is small against the curvature.
@@ -216,13 +223,8 @@ def test_a_search_that_joins_a_known_mode_stops_there(walk, walk_obs):
     where they did (the end points a joined search would have reached are within the local tolerance)."""
     bundle, _ = walk
     obs, _ = walk_obs
-    state = map_backend.init(bundle, obs, config=FAST)
-    for t in range(3):
-        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+    state, posterior, start = _frame_3_search(bundle, obs)
     model = state.model
-    posterior = map_backend.frame_posterior(model, obs.uv[3], obs.confidence[3], state.history)
-    start = posterior.components[-1].mean_theta.copy()
-    start[model.params.slices["x"]] = state.history[-1][model.params.slices["x"]]
     known_theta, known_value, _ = map_backend._local_search(model, posterior, start)
     other = start + 0.02 * np.random.default_rng(0).standard_normal(start.shape)
     full = map_backend._local_search(model, posterior, other)
