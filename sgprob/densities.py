@@ -22,7 +22,7 @@ from typing import ClassVar
 import numpy as np
 
 from sgprob.errors import InputError
-from sgprob.logdensity import LogDensity, ParameterLayout
+from sgprob.logdensity import LogDensity, ParameterLayout, logp_and_grad_batch
 from sgprob.logdensity import as_theta as _as_theta
 from sgprob.logdensity import as_thetas as _as_thetas
 
@@ -831,10 +831,11 @@ class SecondOrderDynamics:
         return value + np.sum(0.5 * rot ** 2 + self._rotation_logp(rot), axis=-1)
 
     def _weights(self, z: np.ndarray) -> np.ndarray:
-        """``−d logp / d(z²/2)`` per channel ``(6+D,)``: 1, and ``(ν+1)/(ν+z²)`` on the Student-t channels."""
-        weights = np.ones(len(z))
+        """``−d logp / d(z²/2)`` per channel, ``z (..., 6+D)``: 1, and ``(ν+1)/(ν+z²)`` on the Student-t
+        channels."""
+        weights = np.ones(z.shape)
         if self.rotation_df is not None:
-            weights[3:6] = (self.rotation_df + 1) / (self.rotation_df + z[3:6] ** 2)
+            weights[..., 3:6] = (self.rotation_df + 1) / (self.rotation_df + z[..., 3:6] ** 2)
         return weights
 
     def channel_logp(self, theta) -> np.ndarray:
@@ -870,6 +871,13 @@ class SecondOrderDynamics:
 
     def logp_batch(self, thetas) -> np.ndarray:
         return self._value((_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma)
+
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        thetas = _as_thetas(thetas, self.dim)
+        z = (thetas[:, self._gy] - self.mean) / self.sigma
+        grad = np.zeros(thetas.shape)
+        grad[:, self._gy] = -self._weights(z) * z / self.sigma
+        return self._value(z), grad
 
 
 class GaussianPrediction:
@@ -932,6 +940,14 @@ class GaussianPrediction:
         z = (_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) @ self._white.T
         return -0.5 * np.sum(z * z, axis=1)
 
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        thetas = _as_thetas(thetas, self.dim)
+        r = thetas[:, self._gy] - self.mean
+        pr = r @ self.precision
+        grad = np.zeros(thetas.shape)
+        grad[:, self._gy] = -pr
+        return -0.5 * np.sum(r * pr, axis=1), grad
+
 
 class FramePosterior:
     """Unnormalised log posterior of one frame: the sum of its components (paper eqs. 8-9).
@@ -991,3 +1007,13 @@ class FramePosterior:
             if w:
                 total += w * c.logp_batch(thetas)
         return total
+
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        thetas = _as_thetas(thetas, self.dim)
+        value, grad = np.zeros(len(thetas)), np.zeros(thetas.shape)
+        for w, c in zip(self._weights, self.components):
+            if w:
+                v, g = logp_and_grad_batch(c, thetas)
+                value += w * v
+                grad += g if w == 1.0 else w * g
+        return value, grad

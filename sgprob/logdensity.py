@@ -5,10 +5,12 @@ A target distribution over a flat parameter vector θ of length ``dim`` is any o
 - ``dim: int``
 - ``logp(theta (n,)) -> float``: the log density up to an additive constant (``-inf`` outside the support),
 - ``logp_and_grad(theta (n,)) -> (float, grad (n,))``: the same value and its gradient dlogp/dθ,
-- ``logp_batch(thetas (B, n)) -> (B,)``: the log density of many points at once, vectorised.
+- ``logp_batch(thetas (B, n)) -> (B,)``: the log density of many points at once, vectorised,
+- optionally ``logp_and_grad_batch(thetas (B, n)) -> ((B,), (B, n))``: values and gradients of many points
+  (:func:`logp_and_grad_batch` falls back to one ``logp_and_grad`` call per point without it).
 
-MAP optimisers use ``logp_and_grad``, the ensemble MCMC and the particle filter use ``logp_batch``.
-Nothing else is assumed (BlackJAX style): the pose prior, the reprojection likelihood and the dynamics are
+MAP optimisers use ``logp_and_grad``, the ensemble MCMC and the particle filter use ``logp_batch``, the MCMC's
+Hamiltonian move ``logp_and_grad_batch``. Nothing else is assumed (BlackJAX style): the pose prior, the reprojection likelihood and the dynamics are
 combined into such an object by :mod:`sgprob.densities`, and any other model can be plugged in the same way.
 
 This module also holds the pieces shared by models, backends and tests:
@@ -38,6 +40,8 @@ __all__ = [
     "as_thetas",
     "check_batch_consistency",
     "check_gradient",
+    "check_gradient_batch",
+    "logp_and_grad_batch",
 ]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -54,6 +58,21 @@ class LogDensity(Protocol):
     def logp_and_grad(self, theta: np.ndarray) -> tuple[float, np.ndarray]: ...
 
     def logp_batch(self, thetas: np.ndarray) -> np.ndarray: ...
+
+
+def logp_and_grad_batch(density: LogDensity, thetas) -> tuple[np.ndarray, np.ndarray]:
+    """Values ``(B,)`` and gradients ``(B, n)`` of ``density`` at ``thetas (B, n)``: its own vectorised
+    ``logp_and_grad_batch`` if it has one, else ``logp_and_grad`` point by point."""
+    x = as_thetas(thetas, int(density.dim))
+    batched = getattr(density, "logp_and_grad_batch", None)
+    if batched is not None:
+        value, grad = batched(x)
+        return np.asarray(value, dtype=float), np.asarray(grad, dtype=float)
+    value = np.empty(len(x))
+    grad = np.empty(x.shape)
+    for i, row in enumerate(x):
+        value[i], grad[i] = density.logp_and_grad(row)
+    return value, grad
 
 
 def as_theta(theta, dim: int, name: str = "theta") -> np.ndarray:
@@ -221,8 +240,9 @@ class Reparametrized:
     forward : u (..., n) -> θ (..., n).
     inverse : θ (..., n) -> u (..., n); used by :meth:`to_u` to map e.g. a MAP point into u.
     log_abs_det_jac : u (..., n) -> (...,), log|det dforward/du|.
-    vjp : optional (u (n,), g (n,)) -> Jᵀ g with J = dforward/du at u; needed for ``logp_and_grad``.
-    grad_log_abs_det_jac : optional u (n,) -> (n,); needed for ``logp_and_grad``.
+    vjp : optional (u (..., n), g (..., n)) -> Jᵀ g with J = dforward/du at u, row by row; needed for the
+        gradients.
+    grad_log_abs_det_jac : optional u (..., n) -> (..., n); needed for the gradients.
     """
 
     def __init__(
@@ -265,8 +285,8 @@ class Reparametrized:
             forward=lambda u: shift + np.asarray(u, dtype=float) @ scale.T,
             inverse=lambda th: linalg.lu_solve(lu, (np.asarray(th, dtype=float) - shift).T).T,
             log_abs_det_jac=lambda u: np.full(np.shape(u)[:-1], logdet),
-            vjp=lambda u, g: scale.T @ g,
-            grad_log_abs_det_jac=lambda u: np.zeros(n),
+            vjp=lambda u, g: np.asarray(g, dtype=float) @ scale,
+            grad_log_abs_det_jac=lambda u: np.zeros(np.shape(u)),
         )
 
     @classmethod
@@ -297,7 +317,7 @@ class Reparametrized:
             inverse=inverse,
             log_abs_det_jac=lambda u: np.sum(np.asarray(u, dtype=float) * m, axis=-1),
             vjp=lambda u, g: g * np.where(m, np.exp(np.where(m, u, 0.0)), 1.0),
-            grad_log_abs_det_jac=lambda u: m.astype(float),
+            grad_log_abs_det_jac=lambda u: np.broadcast_to(m.astype(float), np.shape(u)),
         )
 
     def to_u(self, theta) -> np.ndarray:
@@ -321,16 +341,27 @@ class Reparametrized:
             return lp
         return lp + float(self.log_abs_det_jac(u))
 
-    def logp_and_grad(self, u) -> tuple[float, np.ndarray]:
+    def _check_gradient_maps(self) -> None:
         if self._vjp is None or self._grad_ladj is None:
             raise NotImplementedError(
                 "this Reparametrized density was built without vjp / grad_log_abs_det_jac, "
                 "so it has no gradient; pass them to the constructor")
+
+    def logp_and_grad(self, u) -> tuple[float, np.ndarray]:
+        self._check_gradient_maps()
         u = as_theta(u, self.dim, "u")
         lp, g = self.base.logp_and_grad(self.to_theta(u))
         value = float(lp) + float(self.log_abs_det_jac(u))
         grad = np.asarray(self._vjp(u, np.asarray(g, dtype=float)), dtype=float) + self._grad_ladj(u)
         return value, grad
+
+    def logp_and_grad_batch(self, us) -> tuple[np.ndarray, np.ndarray]:
+        """Values ``(B,)`` and gradients ``(B, n)`` at ``us (B, n)``, from the base's batched gradient."""
+        self._check_gradient_maps()
+        u = as_thetas(us, self.dim, "us")
+        lp, g = logp_and_grad_batch(self.base, self.to_theta(u))
+        value = lp + np.asarray(self.log_abs_det_jac(u), dtype=float)
+        return value, np.asarray(self._vjp(u, g), dtype=float) + self._grad_ladj(u)
 
 
 def check_gradient(density: LogDensity, theta, eps: float = 1e-6, atol: float = 1e-6) -> float:
@@ -357,6 +388,22 @@ def check_gradient(density: LogDensity, theta, eps: float = 1e-6, atol: float = 
     v0 = float(density.logp(x))
     value_err = abs(float(value) - v0) / max(abs(v0), 1.0)
     return float(max(rel.max(initial=0.0), value_err))
+
+
+def check_gradient_batch(density: LogDensity, thetas) -> float:
+    """Max relative difference between :func:`logp_and_grad_batch` and ``logp_and_grad`` row by row (values and
+    gradients, relative to ``max(1, |value|)`` and ``max(1, |gradient|)``; should be ~1e-12)."""
+    x = as_thetas(thetas, int(density.dim))
+    value, grad = logp_and_grad_batch(density, x)
+    if value.shape != (len(x),) or grad.shape != x.shape:
+        raise InputError(f"logp_and_grad_batch returned shapes {value.shape} and {grad.shape}, expected "
+                         f"({len(x)},) and {x.shape}")
+    worst = 0.0
+    for row, v, g in zip(x, value, grad):
+        v1, g1 = density.logp_and_grad(row)
+        g1 = np.asarray(g1, dtype=float)
+        worst = max(worst, abs(v - v1) / max(1.0, abs(v1)), float(np.max(np.abs(g - g1))) / max(1.0, np.max(np.abs(g1))))
+    return worst
 
 
 def check_batch_consistency(density: LogDensity, thetas) -> float:

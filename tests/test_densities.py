@@ -20,7 +20,11 @@ from sgprob.densities import (
     frame_layout,
 )
 from sgprob.errors import InputError
-from sgprob.logdensity import check_batch_consistency, check_gradient
+from sgprob.logdensity import (
+    check_batch_consistency,
+    check_gradient,
+    check_gradient_batch,
+)
 from sgprob.mocap import PoseLayout, read_amc, read_asf, read_bvh
 from sgprob.models import PPCA, SGPLVM
 from sgprob.observations import PAPER_KEYPOINTS
@@ -223,6 +227,7 @@ def test_dynamics_value_gradient_mean():
     assert check_gradient(dyn, theta) < 1e-6
     assert not dyn.logp_and_grad(theta)[1][10:].any()
     assert check_batch_consistency(dyn, rng.standard_normal((5, params.size))) < 1e-10
+    assert check_gradient_batch(dyn, rng.standard_normal((5, params.size))) < 1e-12
     damped = SecondOrderDynamics(prev1, prev2, sG, 0.1, params, damping_G=0.5, damping_y=0.0)
     np.testing.assert_allclose(damped.mean[:6], prev1[:6] + 0.5 * (prev1[:6] - prev2[:6]))
     np.testing.assert_allclose(damped.mean[6:], prev1[6:10])
@@ -254,6 +259,7 @@ def test_heavy_tailed_root_rotation_dynamics():
     for theta in thetas[:3]:
         assert check_gradient(robust, theta) < 1e-6
     assert check_batch_consistency(robust, thetas) < 1e-10
+    assert check_gradient_batch(robust, thetas) < 1e-12
     # At the prediction both are 0; a yaw 10 σ faster than predicted costs (ν+1)/2 · log(1 + 100/ν) = 8.1
     # nats instead of 50, and the translation, pose and latent channels are unchanged.
     jump = gauss.mean_theta.copy()
@@ -386,6 +392,8 @@ def test_frame_posterior_sums_and_weights_the_prior(walk_prior):
     assert post.logp(theta) == pytest.approx(lik.logp(theta) + 0.3 * prior.logp(theta) + dyn.logp(theta))
     assert check_gradient(post, theta) < 1e-5
     assert check_batch_consistency(post, np.array(thetas)) < 1e-8
+    # The batched gradient: the likelihood's and dynamics' own, the prior's point by point.
+    assert check_gradient_batch(post, np.array(thetas)) < 1e-10
     full = post.with_prior_weight(1.0)
     assert full.logp(theta) - post.logp(theta) == pytest.approx(0.7 * prior.logp(theta))
     with pytest.raises(InputError):

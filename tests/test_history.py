@@ -9,7 +9,7 @@ import pytest
 from sgprob.densities import GaussianPrediction, frame_layout
 from sgprob.errors import InputError
 from sgprob.inference.history import GaussianHistory, gaussian_transport
-from sgprob.logdensity import check_gradient
+from sgprob.logdensity import check_gradient, check_gradient_batch
 
 
 def _exact_update(m, S, H, R, obs):
@@ -155,6 +155,7 @@ def test_gaussian_prediction_density():
     np.testing.assert_allclose(dens.logp_batch(thetas), want, atol=1e-10)
     assert dens.logp(thetas[0]) == pytest.approx(want[0], abs=1e-10)
     assert check_gradient(dens, thetas[0]) < 1e-6
+    assert check_gradient_batch(dens, thetas) < 1e-12
     _, _, curv = dens.logp_grad_and_curvature(thetas[0])
     np.testing.assert_allclose(curv[:10, :10], np.linalg.inv(cov), atol=1e-9)
     assert not curv[10:].any() and not curv[:, 10:].any()

@@ -12,6 +12,8 @@ from sgprob.logdensity import (
     Reparametrized,
     check_batch_consistency,
     check_gradient,
+    check_gradient_batch,
+    logp_and_grad_batch,
 )
 
 
@@ -153,6 +155,13 @@ def test_affine_whitening_gives_a_standard_normal_exactly():
     np.testing.assert_allclose(rep.to_u(rep.to_theta(u)), u, atol=1e-10)
     assert check_gradient(rep, u[0]) < 1e-6
     assert check_batch_consistency(rep, u) < 1e-10
+    # The batched gradient: the base has none, so logp_and_grad_batch goes point by point; the map's
+    # pull-back is batched. In u the gradient of log N(u; 0, I) is −u.
+    assert not hasattr(base, "logp_and_grad_batch")
+    np.testing.assert_allclose(logp_and_grad_batch(rep, u)[1], -u, atol=1e-8)
+    np.testing.assert_allclose(logp_and_grad_batch(base, rep.to_theta(u))[1],
+                               np.array([base.logp_and_grad(t)[1] for t in rep.to_theta(u)]), rtol=1e-14)
+    assert check_gradient_batch(rep, u) < 1e-12
 
 
 class _Exponential:
@@ -182,6 +191,7 @@ def test_log_transform_jacobian_on_a_known_case():
     expected = np.sum(np.log(lam) + u - lam * np.exp(u), axis=-1)
     np.testing.assert_allclose(rep.logp_batch(u), expected, rtol=1e-12)
     assert check_gradient(rep, u[0]) < 1e-6
+    assert check_gradient_batch(rep, u) < 1e-12
     # And it integrates to one in u (a missing or wrong-signed Jacobian would not).
     grid = np.linspace(-25, 5, 60_001)
     one_d = Reparametrized.log_transform(_Exponential([1.5]))
@@ -204,6 +214,8 @@ def test_reparametrized_without_vjp_has_no_gradient():
     assert rep.logp(np.array([0.1])) == pytest.approx(base.logp(np.array([0.2])) + np.log(2))
     with pytest.raises(NotImplementedError):
         rep.logp_and_grad(np.array([0.1]))
+    with pytest.raises(NotImplementedError):
+        rep.logp_and_grad_batch(np.array([[0.1]]))
 
 
 def test_affine_rejects_singular_scale():

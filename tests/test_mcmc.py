@@ -9,7 +9,12 @@ from scipy import stats
 
 from sgprob.errors import InputError
 from sgprob.inference import mcmc
-from sgprob.logdensity import GaussianLogDensity, ParameterLayout
+from sgprob.logdensity import (
+    GaussianLogDensity,
+    ParameterLayout,
+    Reparametrized,
+    check_gradient_batch,
+)
 
 
 def correlated_gaussian(n, seed, cond=1e3):
@@ -267,20 +272,34 @@ class ConjugatePosterior:
     def logp(self, th):
         return float(self.logp_batch(np.asarray(th, float)[None])[0])
 
+    def logp_and_grad_batch(self, th):
+        d = self.ys[None, :, :] - th[:, None, :]
+        grad = -(th - SBC_MU0) @ np.linalg.inv(SBC_S0) + d.sum(axis=1) @ self.lik_prec
+        return self.logp_batch(th), grad
 
-def sbc_replication(_, rng, tau_factor=20.0, tau_rtol=0.2, min_steps=100, max_steps=5000):
+
+def sbc_replication(_, rng, tau_factor=20.0, tau_rtol=0.2, min_steps=100, max_steps=5000, hamiltonian=False):
     """One SBC replication: returns (inside the 90 % interval (2,) bool, rank of the truth (2,) int).
 
     A looser stopping rule than the default (20 τ, τ stable to 20 %) keeps 200 replications within CI time
-    (~125 steps each instead of ~1500); benchmarks/bench_samplers.py runs the default rule.
+    (~125 steps each instead of ~1500); benchmarks/bench_samplers.py runs the default rule. ``hamiltonian``:
+    :class:`mcmc.HamiltonianMove` (on the posterior whitened by its exact covariance, 8 walkers) instead of
+    the default DEMove.
     """
     truth = rng.multivariate_normal(SBC_MU0, SBC_S0)
     ys = rng.multivariate_normal(truth, SBC_S, size=SBC_M)
     post = ConjugatePosterior(ys)
-    res = mcmc.sample(post, post.map_point, scale=1e-3, rng=rng, min_steps=min_steps, max_steps=max_steps,
-                      tau_factor=tau_factor, tau_rtol=tau_rtol, check_every=25)
-    lo, hi = np.quantile(res.samples, [0.05, 0.95], axis=0)
-    draws = res.samples[rng.choice(len(res.samples), SBC_DRAWS, replace=False)]
+    run = {"min_steps": min_steps, "max_steps": max_steps, "tau_factor": tau_factor, "tau_rtol": tau_rtol,
+           "check_every": 25}
+    if hamiltonian:
+        cov = np.linalg.inv(np.linalg.inv(SBC_S0) + SBC_M * post.lik_prec)
+        white = Reparametrized.affine(post, post.map_point, np.linalg.cholesky(cov))
+        state = mcmc.init(white, np.zeros(2), scale=1e-3, n_walkers=8, rng=rng)
+        samples = white.to_theta(mcmc.run(state, white, moves=mcmc.HamiltonianMove(white, 0.5, 3), **run).samples)
+    else:
+        samples = mcmc.sample(post, post.map_point, scale=1e-3, rng=rng, **run).samples
+    lo, hi = np.quantile(samples, [0.05, 0.95], axis=0)
+    draws = samples[rng.choice(len(samples), SBC_DRAWS, replace=False)]
     return (lo < truth) & (truth < hi), (draws < truth).sum(axis=0)
 
 
@@ -296,6 +315,12 @@ def sbc_check(n_reps, seed, n_jobs=2, **kw):
 
 def test_sbc_calibration_on_a_conjugate_gaussian_model():
     coverage, pvals = sbc_check(200, seed=2024)
+    assert 0.85 <= coverage <= 0.95, coverage
+    assert min(pvals) > 0.01, pvals
+
+
+def test_sbc_calibration_of_the_hamiltonian_move():
+    coverage, pvals = sbc_check(200, seed=2025, hamiltonian=True)
     assert 0.85 <= coverage <= 0.95, coverage
     assert min(pvals) > 0.01, pvals
 
@@ -394,3 +419,72 @@ def test_doubling_backend_stores_what_emcee_stores():
     np.testing.assert_array_equal(doubling.get_log_prob(), emcee_default.get_log_prob())
     np.testing.assert_array_equal(doubling.acceptance_fraction, emcee_default.acceptance_fraction)
     assert doubling.iteration == 146 and len(doubling.backend.chain) <= 2 * 146 + 100
+
+
+class _GammaWithGradient(_Gamma):
+    def logp_and_grad_batch(self, th):
+        th = np.asarray(th, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.logp_batch(th), np.where(th > 0, (self.k - 1) / th - 1.0, np.nan)
+
+
+@pytest.mark.parametrize("mixed", [False, True])
+def test_hamiltonian_move_samples_a_correlated_gaussian(mixed):
+    """Alone, and mixed with a random walk (which moves walkers behind the move's back, so its kept gradients
+    must be refreshed), the move leaves a correlated 6-D Gaussian invariant: the mean within 5 Monte Carlo
+    standard errors and the covariance to 10 %. Sampled in coordinates whitened by a wrong covariance
+    (twice as wide in one direction, rotated), as the pose sampler's are by the Laplace fit."""
+    target = correlated_gaussian(6, seed=5, cond=1e2)
+    rng = np.random.default_rng(0)
+    rotation, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+    wrong = np.linalg.cholesky(target.cov) @ rotation @ np.diag([2.0, 1, 1, 1, 1, 0.7])
+    white = Reparametrized.affine(target, target.mean + 0.5, wrong)
+    assert check_gradient_batch(white, rng.standard_normal((5, 6))) < 1e-10
+    move = mcmc.HamiltonianMove(white, 0.4, 6)
+    moves = [(move, 0.5), (emcee.moves.GaussianMove(0.1), 0.5)] if mixed else move
+    start = 0.5 * rng.standard_normal((8, 6))
+    res = mcmc.run(mcmc.init_at(white, start, rng=1), white, min_steps=300, max_steps=5000, tau_rtol=0.1, moves=moves)
+    assert res.converged and res.rhat.max() < 1.05
+    draws = white.to_theta(res.samples)
+    se = np.sqrt(np.diag(target.cov) / res.ess)
+    assert np.all(np.abs(draws.mean(0) - target.mean) < 5 * se)
+    np.testing.assert_allclose(np.cov(draws.T), target.cov, atol=0.1 * np.abs(target.cov).max())
+    # The same seed, the same chain.
+    again = mcmc.run(mcmc.init_at(white, start, rng=1), white, min_steps=300, tau_rtol=0.1,
+                     max_steps=5000, moves=[(mcmc.HamiltonianMove(white, 0.4, 6), 0.5),
+                                              (emcee.moves.GaussianMove(0.1), 0.5)] if mixed
+                     else mcmc.HamiltonianMove(white, 0.4, 6))
+    np.testing.assert_array_equal(again.chain, res.chain)
+
+
+def test_hamiltonian_move_rejects_trajectories_that_leave_the_support():
+    """Gamma(3, 1) on θ > 0, started near 0 with steps long enough to cross it: no draw outside the support
+    (a trajectory through θ <= 0 meets a NaN gradient and is rejected), and the mean k and variance k."""
+    target = _GammaWithGradient()
+    state = mcmc.init(target, np.array([0.5]), scale=0.1, n_walkers=8, rng=2)
+    res = mcmc.run(state, target, min_steps=500, max_steps=5000, tau_rtol=0.1, moves=mcmc.HamiltonianMove(target, 0.8, 3))
+    assert res.converged and np.all(res.samples > 0)
+    se = np.sqrt(target.k / res.ess[0])
+    assert abs(res.samples.mean() - target.k) < 5 * se
+    assert res.samples.var() == pytest.approx(target.k, rel=0.1)
+    for step_size, n_leapfrog, jitter in ((0.0, 3, 0.2), (0.1, 0, 0.2), (0.1, 3, 1.0)):
+        with pytest.raises(InputError):
+            mcmc.HamiltonianMove(target, step_size, n_leapfrog, jitter)
+
+
+def test_tune_step_size_adapts_then_fixes_the_step():
+    """From a step size far too large (nothing accepted) and from one far too small, the warm-up brings the
+    Hamiltonian move's acceptance near the target; after it the step size no longer changes."""
+    target = correlated_gaussian(6, seed=3, cond=10)
+    white = Reparametrized.affine(target, target.mean, np.linalg.cholesky(target.cov))
+    start = 0.5 * np.random.default_rng(0).standard_normal((8, 6))
+    for first in (5.0, 0.01):
+        move = mcmc.HamiltonianMove(white, first, 4)
+        state = mcmc.tune_step_size(mcmc.init_at(white, start, rng=1), white, move, 60, target_accept=0.8)
+        tuned = move.step_size
+        assert 0.2 < tuned < 2.0, (first, tuned)
+        _, chain, _ = mcmc.step(state, white, 200, moves=[move])
+        accepted = np.mean(np.any(np.diff(chain, axis=0) != 0, axis=2))
+        assert 0.65 < accepted < 0.95 and move.step_size == tuned, (first, accepted)
+    with pytest.raises(InputError):
+        mcmc.tune_step_size(state, white, move, 10, target_accept=1.0)

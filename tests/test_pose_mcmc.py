@@ -20,14 +20,16 @@ from sgprob.errors import InputError
 from sgprob.inference import convergence, mcmc
 from sgprob.inference import map as map_backend
 from sgprob.inference import pose_mcmc as pm
+from sgprob.inference.coordinates import DeltaCoordinates
 from sgprob.logdensity import (
     GaussianLogDensity,
     ParameterLayout,
     Reparametrized,
     check_gradient,
+    check_gradient_batch,
 )
 from sgprob.mocap import read_bvh
-from sgprob.observations import simulate
+from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.resources_path import resource_path
 from sgprob.training import train_prior
 
@@ -96,6 +98,15 @@ def test_delta_density_jacobian_and_gradient(frame):
     assert np.linalg.slogdet(jac)[1] == pytest.approx(float(dens.log_abs_det_jac(phi)), abs=1e-6)
     np.testing.assert_allclose(dens.to_u(dens.to_theta(phi)), phi, atol=1e-10)
     assert check_gradient(dens, phi) < 1e-5
+    # The closed-form batched gradient (the Hamiltonian move's) equals the generic one row by row, and the
+    # coordinates' batched pull-back their single-point one.
+    phis = phi + 0.3 * np.random.default_rng(4).standard_normal((6, len(phi)))
+    assert check_gradient_batch(dens, phis) < 1e-10
+    g = np.random.default_rng(5).standard_normal(phis.shape)
+    coords = DeltaCoordinates(model.prior, model.params)
+    # (The prior's batched prediction differs from its single-point one at round-off, ~1e-11.)
+    np.testing.assert_allclose(coords.vjp(phis, g), [coords.vjp(p, gi) for p, gi in zip(phis, g)], rtol=1e-9,
+                               atol=1e-10)
     # In φ the eq.-5 prior is exactly -|δ|²/2 - |x|²/2 (up to a constant).
     pp = PosePrior(model.prior, model.params, 1.0)
     prior_phi = pm.delta_density(FramePosterior([pp]), model.prior, model.params)
@@ -116,13 +127,17 @@ def test_delta_density_jacobian_and_gradient(frame):
         assert type(closed) is not Reparametrized
         np.testing.assert_allclose(closed.logp_batch(phis), generic.logp_batch(phis), rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(closed.logp_batch(phis[:1])[0], closed.logp(phis[0]), rtol=1e-12, atol=1e-9)
+        assert check_gradient_batch(closed, phis) < 1e-9
 
 
-def test_sample_frame_recovers_a_gaussian():
+@pytest.mark.parametrize("local_move", ["random_walk", "hamiltonian"])
+def test_sample_frame_recovers_a_gaussian(local_move):
     rng = np.random.default_rng(4)
     A = rng.standard_normal((6, 6))
     target = GaussianLogDensity(np.arange(6.0), A @ A.T + 0.1 * np.eye(6))
-    fs = pm.sample_frame(target, np.arange(6.0) + 0.3, config=pm.McmcConfig(n_walkers=32), rng=5)
+    config = pm.McmcConfig(n_walkers=32, local_move=local_move,
+                           independence_weight=0.5 if local_move == "hamiltonian" else 0.9)
+    fs = pm.sample_frame(target, np.arange(6.0) + 0.3, config=config, rng=5)
     assert fs.converged and fs.n_steps >= 50 * fs.tau.max()
     se = np.sqrt(np.diag(target.cov) / fs.ess)
     assert np.all(np.abs(fs.theta.mean(0) - target.mean) < 5 * se)
@@ -318,7 +333,7 @@ def test_independence_move_samples_a_gaussian(moves):
     config = pm.McmcConfig(independence_weight=1.0 if moves == "independence" else 0.7, latent_weight=0.0,
                            proposal_df=5.0, proposal_scale=2.0)
     state = mcmc.init(target, np.zeros(3), scale=0.5, n_walkers=8, rng=3)
-    res = mcmc.run(state, target, min_steps=500, max_steps=20000, moves=pm._moves(config, 8, 3))
+    res = mcmc.run(state, target, min_steps=500, max_steps=20000, moves=pm._moves(config, target, 8))
     assert res.converged
     se = np.sqrt(np.diag(target.cov) / res.ess)
     assert np.all(np.abs(res.samples.mean(0) - target.mean) < 5 * se)
@@ -396,6 +411,11 @@ def test_latent_prior_moves_ratio_and_invariance():
         np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.1 * np.abs(cov).max())
     with pytest.raises(InputError):
         pm.McmcConfig(independence_weight=0.8, latent_weight=0.3)
+    with pytest.raises(InputError, match="local_move"):
+        pm.McmcConfig(local_move="leapfrog")
+    for bad in ({"hmc_step_size": 0.0}, {"hmc_leapfrog": 0}, {"hmc_warmup": -1}, {"hmc_target_accept": 1.0}):
+        with pytest.raises(InputError, match="hmc_"):
+            pm.McmcConfig(local_move="hamiltonian", **bad)
 
 
 def test_training_latent_prior_gradient_and_exact_sampler():
@@ -508,6 +528,27 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     assert metrics["mpjpe_mm"] < 150 and 0.0 <= metrics["coverage_90"] <= 1.0
     summary = diagnose(path, tmp_path / "diag", truth=truth)
     assert "ess.png" in summary["files"] and "corner_latent.png" in summary["files"]
+
+
+def test_hamiltonian_local_move_mixes_a_golf_frame_the_default_does_not(cmu_dir):
+    """CMU golf frame 14 of benchmarks/bench_mcmc_tracking.py's sequence (the SGPLVM of 35 swing poses, the
+    paper's 7 golf keypoints, MAP history), with that benchmark's generator for the frame: the default moves
+    leave the walkers apart after their 5000 steps (R̂ > 1.5, bulk ESS under 100: the posterior is curved far
+    from the Laplace fit), the Hamiltonian local move mixes them (R̂ < 1.1, bulk ESS >= 200), converged. On the
+    synthetic swing's frames 0 and 2 it does not do better (docs/uncertainty.md): this is one measured case."""
+    motion = read_bvh(cmu_dir / "golf" / "cmuGolf.bvh")
+    golf = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
+    obs, _ = simulate(motion, PAPER_KEYPOINTS["golf"], start=82, stop=402, step=4, layout=golf.layout, rng=1)
+    t = 14
+    model, posterior, theta = _frame(golf, (obs, None), t=t)
+    runs = {}
+    for local_move, weight in (("random_walk", 0.9), ("hamiltonian", 0.5)):
+        config = pm.McmcConfig(local_move=local_move, independence_weight=weight)
+        rng = mcmc.spawn_generators(np.random.default_rng(0), 80)[t]
+        runs[local_move] = pm.sample_frame(posterior, theta, model.prior, model.params, config, rng)
+    default, hmc = runs["random_walk"], runs["hamiltonian"]
+    assert default.rhat.max() > 1.5 and default.ess_bulk.min() < 100, (default.rhat.max(), default.ess_bulk.min())
+    assert hmc.rhat.max() < 1.1 and hmc.ess_bulk.min() >= 200 and hmc.converged, (hmc.rhat.max(), hmc.ess_bulk.min())
 
 
 def test_n_jobs_does_not_change_the_result(bundle, observed):

@@ -30,9 +30,12 @@ class DeltaCoordinates:
         :meth:`vjp` needs): the map of the batched densities."""
         phi = np.asarray(phi, dtype=float)
         mean, var = self.prior.predict(phi[..., self._x])
+        return self._theta(phi, mean, var), var
+
+    def _theta(self, phi, mean, var) -> np.ndarray:
         theta = phi.copy()
         theta[..., self._y] = mean + (np.sqrt(var)[..., None] / self.prior.W) * phi[..., self._y]
-        return theta, var
+        return theta
 
     def to_theta(self, phi):
         return self.theta_and_variance(phi)[0]
@@ -45,15 +48,25 @@ class DeltaCoordinates:
         return phi
 
     def vjp(self, phi, g):
-        """``(dθ/dφ)ᵀ g`` at φ ``(dim,)``: the gradient in φ of a function with θ-gradient g."""
-        x = phi[self._x]
-        delta = phi[self._y]
-        _, var, dmean, dvar = self.prior.predict_grad(x)
-        sd = np.sqrt(var)
-        s, dsd = sd / self.prior.W, dvar / (2 * sd)
-        gy = g[self._y]
-        out = g.copy()
-        out[self._y] = s * gy
-        # y = f(x) + (σ(x)/W) δ: dy/dx = df/dx + (δ/W) ⊗ dσ/dx.
-        out[self._x] = g[self._x] + dmean.T @ gy + dsd * float(np.sum(delta / self.prior.W * gy))
-        return out
+        """``(dθ/dφ)ᵀ g`` at φ ``(..., dim)``, row by row: the gradient in φ of a function with θ-gradient g."""
+        phi = np.asarray(phi, dtype=float)
+        return self.pullback(phi, *self.prior.predict_grad(phi[..., self._x]))[1](g)
+
+    def pullback(self, phi, mean, var, dmean, dvar):
+        """``(θ, vjp)`` at φ ``(..., dim)`` from the prior's ``predict_grad`` at its latent (``mean, var, dmean,
+        dvar``): one prediction for the map and its gradient. ``vjp(g)`` is :meth:`vjp` at φ."""
+        theta = self._theta(phi, mean, var)
+        delta = phi[..., self._y]
+        sd = np.sqrt(var)[..., None]
+
+        def vjp(g):
+            g = np.asarray(g, dtype=float)
+            gy = g[..., self._y]
+            out = g.copy()
+            out[..., self._y] = sd / self.prior.W * gy
+            # y = f(x) + (σ(x)/W) δ: dy/dx = df/dx + (δ/W) ⊗ dσ/dx.
+            along = np.sum(delta / self.prior.W * gy, axis=-1, keepdims=True)
+            out[..., self._x] = g[..., self._x] + (gy[..., None, :] @ dmean)[..., 0, :] + dvar / (2 * sd) * along
+            return out
+
+        return theta, vjp

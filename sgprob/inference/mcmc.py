@@ -49,10 +49,11 @@ import scipy.fft
 
 from sgprob.errors import InputError
 from sgprob.inference import convergence
-from sgprob.logdensity import LogDensity, ParameterLayout, as_theta
+from sgprob.logdensity import LogDensity, ParameterLayout, as_theta, logp_and_grad_batch
 
 __all__ = [
     "EnsembleState",
+    "HamiltonianMove",
     "SamplingResult",
     "default_moves",
     "init",
@@ -64,6 +65,7 @@ __all__ = [
     "step",
     "thinned_time",
     "to_inference_data",
+    "tune_step_size",
 ]
 
 
@@ -80,7 +82,8 @@ def integrated_time(chain, c: float = 5.0) -> np.ndarray:
     the walkers' normalised power spectra are averaged before the one inverse transform per dimension
     (the transform is linear, and each walker's lag-0 autocovariance is its sum of squares), and the
     forward transforms are in single precision (the chain is centred in double precision first): τ
-    agrees with emcee's double-precision estimator to ~1e-7 relative.
+    agrees with emcee's double-precision estimator to ~1e-7 relative. Estimates below 1 step (antithetic
+    chains) are raised to 1.
     """
     x = np.asarray(chain, dtype=float)
     if x.ndim != 3 or x.shape[0] < 2:
@@ -103,7 +106,9 @@ def integrated_time(chain, c: float = 5.0) -> np.ndarray:
     taus = 2.0 * np.cumsum(acf, axis=0) - 1.0
     past = np.arange(steps)[:, None] >= c * taus
     window = np.where(past.any(axis=0), past.argmax(axis=0), steps - 1)
-    return taus[window, np.arange(n)]
+    # An antithetic chain (a Hamiltonian move's, with negative lag-1 autocorrelation) can give a sum below 1,
+    # even below 0, which would make the ESS exceed the draws or turn negative: count its draws as independent.
+    return np.maximum(taus[window, np.arange(n)], 1.0)
 
 
 def thinned_time(chain, previous) -> np.ndarray:
@@ -347,6 +352,100 @@ class _Sampler(emcee.EnsembleSampler):
         return log_prob, None
 
 
+class HamiltonianMove(emcee.moves.Move):
+    """Hamiltonian Monte Carlo, each walker a chain of its own: ``n_leapfrog`` leapfrog steps of size ε on
+    ``H(θ, p) = −logp(θ) + |p|²/2`` (identity mass: for coordinates whitened so the target is roughly standard
+    normal), then a Metropolis accept of ``exp(−ΔH)`` (Neal 2011, "MCMC using Hamiltonian dynamics").
+
+    ε is ``step_size · (1 + jitter · v)``, v uniform on [−1, 1], drawn per walker and step independently of the
+    state (so the move stays reversible), which breaks the periodic orbits a fixed trajectory length can fall
+    into. Gradients come from :func:`~sgprob.logdensity.logp_and_grad_batch` of ``density``, the target the
+    sampler is built on, all walkers in one call per leapfrog step; the gradient at the walkers is kept from
+    the move's last step and recomputed only for walkers another move has moved. A trajectory that leaves the
+    support (a non-finite value or gradient) is rejected. Draws come from emcee's RandomState.
+
+    Unlike the ensemble moves it costs ``n_leapfrog`` gradient evaluations per walker and step; it follows a
+    curved or strongly correlated posterior where a random walk diffuses and an independence proposal sticks.
+    :func:`tune_step_size` adapts ε in a warm-up.
+    """
+
+    def __init__(self, density: LogDensity, step_size: float, n_leapfrog: int, jitter: float = 0.2):
+        if not (np.isfinite(step_size) and step_size > 0):
+            raise InputError(f"step_size must be positive, got {step_size}")
+        if int(n_leapfrog) < 1:
+            raise InputError(f"n_leapfrog must be >= 1, got {n_leapfrog}")
+        if not 0 <= jitter < 1:
+            raise InputError(f"jitter must lie in [0, 1), got {jitter}")
+        self.density = density
+        self.step_size = float(step_size)
+        self.n_leapfrog = int(n_leapfrog)
+        self.jitter = float(jitter)
+        self._walkers = None      # (coords, grad) after this move's last step
+        self._target_accept = None    # set by tune_step_size while it adapts ε
+
+    def _gradient(self, coords) -> np.ndarray:
+        if self._walkers is None or self._walkers[0].shape != coords.shape:
+            return logp_and_grad_batch(self.density, coords)[1]
+        known, grad = self._walkers
+        moved = np.any(coords != known, axis=1)
+        if moved.any():
+            grad = grad.copy()
+            grad[moved] = logp_and_grad_batch(self.density, coords[moved])[1]
+        return grad
+
+    def propose(self, model, state):
+        random = model.random
+        n_walkers, n = state.coords.shape
+        grad = self._gradient(state.coords)
+        eps = self.step_size * (1.0 + self.jitter * (2.0 * random.rand(n_walkers, 1) - 1.0))
+        momentum = random.randn(n_walkers, n)
+        start_energy = state.log_prob - 0.5 * np.sum(momentum ** 2, axis=1)
+        q = state.coords.copy()
+        p = momentum + 0.5 * eps * grad
+        ok = np.all(np.isfinite(grad), axis=1)
+        for i in range(self.n_leapfrog):
+            q = q + eps * p
+            log_prob, g = logp_and_grad_batch(self.density, q)
+            good = np.isfinite(log_prob) & np.all(np.isfinite(g), axis=1)
+            ok &= good
+            g[~good] = 0.0
+            p = p + (eps if i < self.n_leapfrog - 1 else 0.5 * eps) * g
+        with np.errstate(invalid="ignore"):
+            log_ratio = np.where(ok, log_prob - 0.5 * np.sum(p ** 2, axis=1) - start_energy, -np.inf)
+        accepted = np.log(random.rand(n_walkers)) < log_ratio
+        if self._target_accept is not None:
+            # The mean acceptance probability, less noisy than the accepted fraction.
+            rate = float(np.mean(np.exp(np.minimum(np.nan_to_num(log_ratio, nan=-np.inf), 0.0))))
+            self.step_size *= float(np.exp(rate - self._target_accept))
+        new = self.update(state, emcee.State(q, log_prob=log_prob), accepted)
+        self._walkers = (new.coords.copy(), np.where(accepted[:, None], g, grad))
+        return new, accepted
+
+
+def tune_step_size(state: EnsembleState, density: LogDensity, move: HamiltonianMove, n_steps: int,
+                   target_accept: float = 0.9) -> EnsembleState:
+    """Warm-up: ``n_steps`` steps of ``move`` alone, its step size multiplied after each by
+    ``exp(a − target_accept)``, a the walkers' mean acceptance probability. Returns the ensemble after them; the
+    move keeps the tuned step size, fixed from then on (the chain that follows is a Markov chain; the warm-up
+    draws are not part of it).
+
+    The leapfrog's error grows with ε, and the posterior's narrowest directions in the whitened coordinates
+    vary from frame to frame: on the golf swing a fixed ε = 0.3 left one frame at an acceptance of 1.6 % (all
+    moves) where most had ~60 %. The high default target keeps ε near 0.3 on those; at 0.65 it grew to
+    0.42-0.51 and the chains' τ from 4-6 to 14-33 steps (``docs/uncertainty.md``).
+    """
+    if not 0 < target_accept < 1:
+        raise InputError(f"target_accept must lie in (0, 1), got {target_accept}")
+    if int(n_steps) < 1:
+        return state
+    move._target_accept = float(target_accept)
+    try:
+        state, _, _ = step(state, density, int(n_steps), moves=[move])
+    finally:
+        move._target_accept = None
+    return state
+
+
 def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> _Sampler:
     n = _check_density(density)
     if state.dim != n:
@@ -532,8 +631,8 @@ def _post_burn_in(sampler, tau_full) -> tuple[int, int, np.ndarray, np.ndarray]:
         thin = max(1, int(0.5 * tau_full.min()))
     else:
         burn, thin = n_steps // 2, 1
-    # An unconverged short run may have 2τ > n_steps; keep at least the second half.
-    burn = min(burn, n_steps // 2)
+    # An unconverged short run may have 2τ > n_steps; keep at least the second half, and two steps for τ.
+    burn = min(burn, n_steps // 2, n_steps - 2)
     tau = thinned_time(sampler.get_chain(discard=burn), tau_full)
     return burn, thin, tau, sampler.nwalkers * (n_steps - burn) / tau
 

@@ -15,7 +15,8 @@ default, on a Gaussian over the previous frames' states propagated from their dr
         proposal: a Student-t on u, plus a t at each further mode that importance draws point to
             (mixture_proposal); walkers started from an importance resample of its draws
         emcee run of 16 walkers: independence move from that mixture with block-evaluated proposals
-            (+ opt-in latent moves) + a Gaussian random walk; vectorize=True
+            (+ opt-in latent moves) + a Gaussian random walk, or (opt-in, local_move="hamiltonian") Hamiltonian
+            Monte Carlo on u with its step size tuned in a short warm-up; vectorize=True
         run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
         outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
 
@@ -33,7 +34,8 @@ default; the MAP tracker maximises a tempered objective (``MapConfig.variance_we
 tracks better, but that is not the posterior of the model, and only the true posterior is calibrated.
 
 The batched log density is the FramePosterior's own ``logp_batch``, whose image term evaluates the keypoints'
-forward kinematics as per-joint column updates vectorised over walkers (``densities._ColumnKinematics``).
+forward kinematics as per-joint column updates vectorised over walkers (``densities._ColumnKinematics``); the
+Hamiltonian move's batched gradient is :class:`_DeltaDensity`'s ``logp_and_grad_batch``.
 """
 
 from __future__ import annotations
@@ -58,7 +60,13 @@ from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
 from sgprob.inference.coordinates import DeltaCoordinates
 from sgprob.inference.history import GaussianHistory, gaussian_transport
-from sgprob.logdensity import ParameterLayout, Reparametrized, as_theta, as_thetas
+from sgprob.logdensity import (
+    ParameterLayout,
+    Reparametrized,
+    as_theta,
+    as_thetas,
+    logp_and_grad_batch,
+)
 
 __all__ = [
     "CalibrationResult",
@@ -110,6 +118,11 @@ class McmcConfig:
         them to the proposal. For posteriors whose latent is weakly identified - eq. 5's ``N(0, I)`` latent far
         from the training latents - where the chain otherwise keeps to the latent mode it starts in
         (``docs/uncertainty.md``, "Calibration").
+    local_move: the move that takes the probability the independence and latent moves leave:
+        ``"random_walk"`` (a Gaussian random walk, or DEMove with ``>= 2·dim`` walkers; :func:`_moves`) or
+        ``"hamiltonian"`` (:class:`mcmc.HamiltonianMove` with ``hmc_leapfrog`` leapfrog steps, in the whitened
+        coordinates; its step size starts at ``hmc_step_size`` and is tuned to an acceptance of
+        ``hmc_target_accept`` in ``hmc_warmup`` steps of the move alone before the run, :func:`mcmc.tune_step_size`).
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that ends with fewer than ``min_ess``
@@ -139,6 +152,11 @@ class McmcConfig:
     latent_modes: int = 0
     proposal_draws: int = 1024
     mode_separation: float = 1.0
+    local_move: str = "random_walk"
+    hmc_step_size: float = 0.3
+    hmc_leapfrog: int = 14
+    hmc_warmup: int = 10
+    hmc_target_accept: float = 0.9
     block_steps: int = 64
     min_steps: int = 200
     max_steps: int = 5000
@@ -168,6 +186,13 @@ class McmcConfig:
             raise InputError(f"latent_modes must be >= 0, got {self.latent_modes}")
         if self.min_ess < 0 or self.ess_extension < 0:
             raise InputError(f"min_ess and ess_extension must be >= 0, got {self.min_ess} and {self.ess_extension}")
+        if self.local_move not in ("random_walk", "hamiltonian"):
+            raise InputError(f"local_move must be 'random_walk' or 'hamiltonian', got {self.local_move!r}")
+        if not (self.hmc_step_size > 0 and int(self.hmc_leapfrog) >= 1 and int(self.hmc_warmup) >= 0
+                and 0 < self.hmc_target_accept < 1):
+            raise InputError("need hmc_step_size > 0, hmc_leapfrog >= 1, hmc_warmup >= 0 and hmc_target_accept in "
+                             f"(0, 1); got {self.hmc_step_size}, {self.hmc_leapfrog}, {self.hmc_warmup}, "
+                             f"{self.hmc_target_accept}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
             raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
                              f"{self.independence_weight} and {self.latent_weight}")
@@ -263,7 +288,7 @@ class TrainingLatentPrior:
 
 
 class _DeltaDensity(Reparametrized):
-    """:func:`delta_density`'s density; its batched value evaluates the pose prior in φ in closed form.
+    """:func:`delta_density`'s density; its batched value and gradient evaluate the pose prior in φ in closed form.
 
     With ``y = f(x) + σ(x)/W ⊙ δ``, a :class:`PosePrior` of weight w (the frame posterior's ``prior_weight``)
     and variance weight v is ``w (−|δ|²/2 − v (D/2) ln σ²(x) − |x|²/2)``; with ``log|det dθ/dφ|`` that is
@@ -281,15 +306,35 @@ class _DeltaDensity(Reparametrized):
         self._rest = [c for c in posterior.components if c is not pose_prior]
         self._weight = posterior.prior_weight
         self._pose_prior = pose_prior
+        self._relief = (1.0 - self._weight * pose_prior.variance_weight) * 0.5 * pose_prior.prior.pose_dim
+
+    def _plus_prior(self, lp, u, var) -> np.ndarray:
+        """``lp (B,)`` plus the pose prior in φ with the log-Jacobian."""
+        sl = self._coords.params.slices
+        return lp - 0.5 * self._weight * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
+            + self._relief * np.log(var) - self._log_w
 
     def logp_batch(self, us) -> np.ndarray:
         u = as_thetas(us, self.dim, "us")
-        prior, w = self._pose_prior.prior, self._weight
         theta, var = self._coords.theta_and_variance(u)
-        lp = sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest)
+        return self._plus_prior(sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest), u, var)
+
+    def logp_and_grad_batch(self, us) -> tuple[np.ndarray, np.ndarray]:
+        """The batched value above and its gradient: the other components' θ-gradients pulled back to φ, plus
+        the closed-form prior's own (one ``predict_grad`` for all of it)."""
+        u = as_thetas(us, self.dim, "us")
         sl = self._coords.params.slices
-        return lp - 0.5 * w * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
-            + (1.0 - w * self._pose_prior.variance_weight) * 0.5 * prior.pose_dim * np.log(var) - self._log_w
+        mean, var, dmean, dvar = self._pose_prior.prior.predict_grad(u[:, sl["x"]])
+        theta, vjp = self._coords.pullback(u, mean, var, dmean, dvar)
+        value, g = np.zeros(len(u)), np.zeros(u.shape)
+        for c in self._rest:
+            v, grad = logp_and_grad_batch(c, theta)
+            value += v
+            g += grad
+        grad = vjp(g)
+        grad[:, sl["y"]] -= self._weight * u[:, sl["y"]]
+        grad[:, sl["x"]] += -self._weight * u[:, sl["x"]] + self._relief * dvar / var[:, None]
+        return self._plus_prior(value, u, var), grad
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
@@ -309,9 +354,10 @@ def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
         return 0.5 * D * np.log(prior.predict(np.asarray(u)[..., sl_x])[1]) - log_w
 
     def grad_ladj(u):
-        _, var, _, dvar = prior.predict_grad(np.asarray(u)[sl_x])
-        g = np.zeros(params.size)
-        g[sl_x] = 0.5 * D * np.asarray(dvar) / var
+        u = np.asarray(u, dtype=float)
+        _, var, _, dvar = prior.predict_grad(u[..., sl_x])
+        g = np.zeros(u.shape)
+        g[..., sl_x] = 0.5 * D * dvar / var[..., None]
         return g
 
     pose_priors = [c for c in getattr(posterior, "components", ()) if isinstance(c, PosePrior)]
@@ -566,14 +612,15 @@ class FrameSamples:
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
 
 
-def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = (), components=None) -> list:
+def _moves(config: McmcConfig, density, n_walkers: int, latent: tuple = (), components=None) -> list:
     """emcee moves: the independence move at weight ``independence_weight``, the ``latent`` moves
     (:class:`LatentPriorMove`, with a prior) sharing ``latent_weight``, and a local move with the rest.
 
-    The local move is DEMove when the ensemble has >= 2·dim walkers (a smaller one spans only a
-    subspace, which is why emcee refuses it), otherwise a Gaussian random walk with the optimal
-    scaling for a whitened target, ``N(0, 2.38²/dim · I)``. The local move keeps the chain moving where
-    the target is much denser than the fixed proposal (an independence sampler alone sticks there).
+    The local move (on ``density``, the whitened target) is DEMove when the ensemble has >= 2·dim walkers (a
+    smaller one spans only a subspace, which is why emcee refuses it), otherwise a Gaussian random walk with the
+    optimal scaling for a whitened target, ``N(0, 2.38²/dim · I)``; with ``local_move="hamiltonian"`` it is
+    :class:`mcmc.HamiltonianMove` (untuned: :func:`sample_frame` tunes it). The local move keeps the chain
+    moving where the target is much denser than the fixed proposal (an independence sampler alone sticks there).
     Fresh instances: the independence move's buffered proposals belong to one density.
     ``components``: the independence move's mixture (default the t on the whitening).
     """
@@ -582,7 +629,10 @@ def _moves(config: McmcConfig, n_walkers: int, dim: int, latent: tuple = (), com
     if latent and config.latent_weight > 0:
         moves += [(move, config.latent_weight / len(latent)) for move in latent]
     rest = 1.0 - sum(w for _, w in moves)
-    if rest > 0:
+    dim = density.dim
+    if rest > 0 and config.local_move == "hamiltonian":
+        moves.insert(0, (mcmc.HamiltonianMove(density, config.hmc_step_size, config.hmc_leapfrog), rest))
+    elif rest > 0:
         local = emcee.moves.DEMove() if n_walkers >= 2 * dim else emcee.moves.GaussianMove(2.38 ** 2 / dim)
         moves.insert(0, (local, rest))
     return moves
@@ -696,9 +746,13 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     if prior is not None:
         x = params.slices["x"]
         latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
+    moves = _moves(config, white, state.n_walkers, latent, components)
+    for move, _ in moves:
+        if isinstance(move, mcmc.HamiltonianMove):
+            state = mcmc.tune_step_size(state, white, move, config.hmc_warmup, config.hmc_target_accept)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=_moves(config, state.n_walkers, white.dim, latent, components),
+                      moves=moves,
                       min_ess=config.min_ess, max_extra_steps=int(config.ess_extension * config.max_steps))
 
     def to_theta(u):
