@@ -10,8 +10,9 @@ A target distribution over a flat parameter vector θ of length ``dim`` is any o
   (:func:`logp_and_grad_batch` falls back to one ``logp_and_grad`` call per point without it).
 
 MAP optimisers use ``logp_and_grad``, the ensemble MCMC and the particle filter use ``logp_batch``, the MCMC's
-Hamiltonian move ``logp_and_grad_batch``. Nothing else is assumed (BlackJAX style): the pose prior, the reprojection likelihood and the dynamics are
-combined into such an object by :mod:`sgprob.densities`, and any other model can be plugged in the same way.
+Hamiltonian move ``logp_and_grad_batch``. Nothing else is assumed (BlackJAX style): the pose prior, the
+reprojection likelihood and the dynamics are combined into such an object by :mod:`sgprob.densities`, and any
+other model can be plugged in the same way.
 
 This module also holds the pieces shared by models, backends and tests:
 
@@ -402,7 +403,8 @@ def check_gradient_batch(density: LogDensity, thetas) -> float:
     for row, v, g in zip(x, value, grad):
         v1, g1 = density.logp_and_grad(row)
         g1 = np.asarray(g1, dtype=float)
-        worst = max(worst, abs(v - v1) / max(1.0, abs(v1)), float(np.max(np.abs(g - g1))) / max(1.0, np.max(np.abs(g1))))
+        gradient_error = float(np.max(np.abs(g - g1))) / max(1.0, float(np.max(np.abs(g1))))
+        worst = max(worst, abs(v - v1) / max(1.0, abs(v1)), gradient_error)
     return worst
 
 
