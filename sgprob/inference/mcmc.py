@@ -60,6 +60,7 @@ __all__ = [
     "init_at",
     "integrated_time",
     "map_frames",
+    "recompute_moved",
     "run",
     "sample",
     "step",
@@ -352,6 +353,20 @@ class _Sampler(emcee.EnsembleSampler):
         return log_prob, None
 
 
+def recompute_moved(kept, coords, compute) -> np.ndarray:
+    """``compute(coords)`` - per-walker values ``(W, ...)`` a move keeps between its steps (its proposal's ``ln q``,
+    its gradient) - recomputed only for the walkers another move has moved: ``kept = (coords, values)`` from the
+    move's last step (None, or walkers of another shape: everything recomputed)."""
+    if kept is None or kept[0].shape != coords.shape:
+        return compute(coords)
+    known, values = kept
+    moved = np.any(coords != known, axis=1)
+    if moved.any():
+        values = values.copy()
+        values[moved] = compute(coords[moved])
+    return values
+
+
 class HamiltonianMove(emcee.moves.Move):
     """Hamiltonian Monte Carlo, each walker a chain of its own: ``n_leapfrog`` leapfrog steps of size ε on
     ``H(θ, p) = −logp(θ) + |p|²/2`` (identity mass: for coordinates whitened so the target is roughly standard
@@ -383,20 +398,10 @@ class HamiltonianMove(emcee.moves.Move):
         self._walkers = None      # (coords, grad) after this move's last step
         self._target_accept = None    # set by tune_step_size while it adapts ε
 
-    def _gradient(self, coords) -> np.ndarray:
-        if self._walkers is None or self._walkers[0].shape != coords.shape:
-            return logp_and_grad_batch(self.density, coords)[1]
-        known, grad = self._walkers
-        moved = np.any(coords != known, axis=1)
-        if moved.any():
-            grad = grad.copy()
-            grad[moved] = logp_and_grad_batch(self.density, coords[moved])[1]
-        return grad
-
     def propose(self, model, state):
         random = model.random
         n_walkers, n = state.coords.shape
-        grad = self._gradient(state.coords)
+        grad = recompute_moved(self._walkers, state.coords, lambda c: logp_and_grad_batch(self.density, c)[1])
         eps = self.step_size * (1.0 + self.jitter * (2.0 * random.rand(n_walkers, 1) - 1.0))
         momentum = random.randn(n_walkers, n)
         start_energy = state.log_prob - 0.5 * np.sum(momentum ** 2, axis=1)

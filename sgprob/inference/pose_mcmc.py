@@ -458,26 +458,13 @@ class StudentIndependenceMove(emcee.moves.Move):
             self._refill(model, n_walkers, n)
         u, log_prob, log_q = (b[self._next] for b in self._buffer)
         self._next += 1
-        log_q_walkers = self._walkers_log_q(state.coords)
+        # Evaluating the mixture at every walker on every step cost as much as the rest of the step's overhead.
+        log_q_walkers = mcmc.recompute_moved(self._walkers, state.coords, self.log_q)
         log_ratio = log_prob - state.log_prob + log_q_walkers - log_q
         accepted = np.log(model.random.rand(n_walkers)) < log_ratio
         new = self.update(state, emcee.State(u.copy(), log_prob=log_prob.copy()), accepted)
         self._walkers = (new.coords.copy(), np.where(accepted, log_q, log_q_walkers))
         return new, accepted
-
-    def _walkers_log_q(self, coords) -> np.ndarray:
-        """``ln q`` at the walkers, recomputed only for those another move has moved since this one's last step.
-
-        Evaluating the mixture at every walker on every step cost as much as the rest of the step's overhead.
-        """
-        if self._walkers is None or self._walkers[0].shape != coords.shape:
-            return self.log_q(coords)
-        known, log_q = self._walkers
-        moved = np.any(coords != known, axis=1)
-        if moved.any():
-            log_q = log_q.copy()
-            log_q[moved] = self.log_q(coords[moved])
-        return log_q
 
 
 class _Mixture:
