@@ -384,7 +384,7 @@ def test_rhat_and_bulk_ess_report_walkers_stuck_in_different_modes(gauss6_result
     coords = np.random.default_rng(2).standard_normal((16, 3)) + np.repeat([[-6.0, 0, 0], [6.0, 0, 0]], 8, axis=0)
     res = mcmc.run(mcmc.init_at(target, coords, rng=3), target, min_steps=500, max_steps=2000,
                    moves=emcee.moves.GaussianMove(0.5))
-    assert np.all(np.abs(res.samples[:, 0]) > 2)          # no walker changed mode
+    assert np.all(np.sign(res.chain[:, :, 0]) == np.sign(coords[:, :1]))   # no walker changed mode
     assert res.ess[0] > 200                                # τ within a mode is short
     assert res.rhat[0] > 1.5 and res.ess_bulk[0] < 50
     assert np.all(res.rhat[1:] < 1.1)                     # the other coordinates agree

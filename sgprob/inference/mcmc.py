@@ -11,8 +11,9 @@ Typical use, starting from a MAP point ``theta_map``::
 Choices (see docs/inference.md for the measurements behind them):
 
 - **Run length** is not a fixed guess: the chain runs until it is longer than ``tau_factor`` (50) times the
-  integrated autocorrelation time τ of every dimension *and* τ changed by less than ``tau_rtol`` (1 %) since
-  the last check (every 100 steps), emcee's documented convergence rule. τ is emcee's
+  integrated autocorrelation time τ of every dimension *and* the largest τ changed by less than ``tau_rtol``
+  (1 %) since the last check (every 100 steps): emcee's documented convergence rule, except that emcee's
+  example asks the stability of every dimension's τ (see docs/inference.md for why not). τ is emcee's
   ``get_autocorr_time(tol=0)`` estimator (the autocorrelation function averaged over walkers, Sokal's
   automatic window c = 5), computed by :func:`integrated_time` with batched FFTs (on a chain thinned per
   dimension once its τ is known to be long, :func:`thinned_time`).
@@ -500,8 +501,9 @@ def run(
         checks while the chain is clearly shorter than ``tau_factor · τ``). Each check costs an FFT of the
         whole chain; the 1 % stability rule needs checks this close together (estimates 10 % of the chain
         apart differ by more than 1 % from noise alone, which made runs 10x longer).
-    tau_factor, tau_rtol : the convergence rule, ``n_steps > tau_factor · τ_i`` and
-        ``|Δτ_i| / τ_i < tau_rtol`` for every dimension i.
+    tau_factor, tau_rtol : the convergence rule, ``n_steps > tau_factor · τ_i`` for every dimension i and
+        ``|Δ max τ| / max τ < tau_rtol`` (the largest τ, which sets the length, changed by less than
+        ``tau_rtol`` since the last check).
     moves : emcee moves (a move or a list of ``(move, weight)``); default :func:`default_moves`.
     rng : if given, re-seeds emcee's RandomState from it; otherwise the state's RNG state continues.
     progress : show a tqdm bar.
@@ -546,8 +548,10 @@ def run(
             tau = thinned_time(sampler.get_chain(), old_tau)
             finite = bool(np.all(np.isfinite(tau)))
             if finite and old_tau is not None:
+                # Stability is asked of the largest τ, the one that sets the length: with tens of
+                # dimensions, the largest of their noisy relative changes passes a 10 % test by chance only.
                 converged = bool(np.all(tau_factor * tau < sampler.iteration)
-                                 and np.all(np.abs(old_tau - tau) < tau_rtol * tau))
+                                 and abs(old_tau.max() - tau.max()) < tau_rtol * tau.max())
                 if converged:
                     break
             old_tau = tau
