@@ -19,12 +19,8 @@ import numpy as np
 
 from sgprob.camera import Camera
 from sgprob.data import find_trial
-from sgprob.densities import (
-    ReprojectionLikelihood,
-    _ColumnKinematics,
-    _KeypointKinematics,
-)
 from sgprob.mocap import read_amc, read_asf
+from sgprob.mocap.keypoints import KeypointKinematics
 from sgprob.observations import PAPER_KEYPOINTS
 
 
@@ -86,21 +82,23 @@ def projection_batches(sk, channels, repeats: int) -> None:
 
 
 def keypoint_batches(sk, channels, repeats: int) -> None:
-    """The image term's keypoint positions (the walk's 9 keypoints) by both kinematics, per batch size:
-    where the stacked 3x3 products stop being cheaper than the column updates
-    (``ReprojectionLikelihood._SMALL_BATCH``)."""
+    """The image term's keypoint positions and Jacobian (the walk's 9 keypoints, all channels) by the compiled
+    :class:`KeypointKinematics`, per batch size, against the skeleton's numpy kinematics of all joints (the
+    baseline, in the same process; the compiled code is loaded or compiled before timing)."""
     keypoints = [sk.index(name) for name in PAPER_KEYPOINTS["walk"]]
-    column = _ColumnKinematics(sk, keypoints)
-    stacked = _KeypointKinematics(sk, keypoints, np.arange(sk.n_channels))
-    print(f"keypoint positions, {len(keypoints)} keypoints (small-batch threshold "
-          f"{ReprojectionLikelihood._SMALL_BATCH}): median ms per call")
-    for batch in (1, 16, 32, 64, 1024):
+    compiled = KeypointKinematics(sk, keypoints, np.arange(sk.n_channels))
+    compiled.jacobian(channels[:2])
+    print(f"keypoint kinematics, {len(keypoints)} keypoints: median ms per call")
+    for batch in (1, 16, 64, 1024):
         ch = channels[:batch]
         number = max(1, 2000 // batch)
-        t_column, _ = bench(lambda ch=ch: column.positions(ch), repeats, number)
-        t_stacked, _ = bench(lambda ch=ch: stacked.positions(ch), repeats, number)
-        print(f"  B = {batch:5d}: columns {t_column * 1e3:7.3f}  stacked {t_stacked * 1e3:7.3f}  "
-              f"stacked / columns {t_stacked / t_column:5.2f}")
+        t_pos, _ = bench(lambda ch=ch: compiled.positions(ch), repeats, number)
+        t_jac, _ = bench(lambda ch=ch: compiled.jacobian(ch), repeats, number)
+        t_fwd, _ = bench(lambda ch=ch: sk.forward(ch)[:, keypoints], repeats, number)
+        t_skj, _ = bench(lambda ch=ch: sk.jacobian(ch), repeats, number)
+        print(f"  B = {batch:5d}: positions {t_pos * 1e3:7.3f} (Skeleton.forward {t_fwd * 1e3:7.3f}, "
+              f"{t_fwd / t_pos:5.1f}x)  Jacobian {t_jac * 1e3:7.3f} (Skeleton.jacobian {t_skj * 1e3:7.3f}, "
+              f"{t_skj / t_jac:5.1f}x)")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from typing import ClassVar
 
 import numpy as np
 
@@ -25,6 +24,7 @@ from sgprob.errors import InputError
 from sgprob.logdensity import LogDensity, ParameterLayout, logp_and_grad_batch
 from sgprob.logdensity import as_theta as _as_theta
 from sgprob.logdensity import as_thetas as _as_thetas
+from sgprob.mocap.keypoints import KeypointKinematics
 
 __all__ = [
     "FramePosterior",
@@ -71,262 +71,6 @@ def _channel_map(pose_layout, n_root: int, n_pose: int) -> tuple[np.ndarray, np.
     if not np.allclose(probes, np.eye(probes.shape[1])[index]):
         raise InputError("the pose layout does not map each of G and y to exactly one channel")
     return base, index
-
-
-def _skew(axis: int) -> np.ndarray:
-    k = np.zeros((3, 3))
-    e = np.eye(3)[axis]
-    k[[2, 0, 1], [1, 2, 0]] = e
-    k[[1, 2, 0], [2, 0, 1]] = -e
-    return k
-
-
-class _ColumnKinematics:
-    """Keypoint positions of a batch of channel vectors, ``(B, C) -> (B, K, 3)`` (no Jacobian).
-
-    The batched value of the image term, evaluated for every walker or particle, uses this.
-
-    The same kinematics as the skeleton (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``M_j = R_{a1} R_{a2} …``,
-    ``p_j = p_parent + (R_j | R_parent) · offset_j``), restricted to the keypoints and their ancestors.
-    Rotations are kept as three column arrays ``(B, 3)``; right-multiplying by an elementary rotation
-    about axis a only mixes the other two columns, so a joint costs a dozen vector operations over the
-    batch instead of stacked 3x3 matrix products.
-    """
-
-    _OTHER: ClassVar[dict] = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
-
-    def __init__(self, skeleton, keypoints):
-        parents = np.asarray(skeleton.parents)
-        keep: set[int] = set()
-        for k in np.asarray(keypoints):
-            j = int(k)
-            while j >= 0 and j not in keep:
-                keep.add(j)
-                j = int(parents[j])
-        self.joints = sorted(keep)                      # topological: parents first
-        self.parent = {j: int(parents[j]) for j in self.joints}
-        self.offsets = np.asarray(skeleton.offsets, dtype=float)
-        self.own = np.asarray(skeleton.offset_in_own_frame, dtype=bool)
-        pre = np.asarray(skeleton.pre_rotation, dtype=float)
-        self.pre = {j: (None if np.allclose(pre[j], np.eye(3), atol=0, rtol=0) else pre[j]) for j in self.joints}
-        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
-        self.rot = {j: [(kinds[(j, "r" + a)], "xyz".index(a)) for a in skeleton.rotation_order[j]]
-                    for j in self.joints}
-        self.trans = {j: [(ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
-                          if c.joint == j and c.kind[0] == "t"] for j in self.joints}
-        self.keypoints = [int(k) for k in np.asarray(keypoints)]
-        # Rotation channels in evaluation order; _slots[j] = [(row in that list, axis), ...].
-        self._rot_channels = np.array([ci for j in self.joints for ci, _ in self.rot[j]], dtype=int)
-        self._slots, row = {}, 0
-        for j in self.joints:
-            self._slots[j] = [(row + k, axis) for k, (_, axis) in enumerate(self.rot[j])]
-            row += len(self.rot[j])
-
-    @staticmethod
-    def _times(cols, M):
-        """Columns of ``R · M`` for a constant 3x3 M."""
-        return [cols[0] * M[0, j] + cols[1] * M[1, j] + cols[2] * M[2, j] for j in range(3)]
-
-    def positions(self, ch: np.ndarray) -> np.ndarray:
-        B = ch.shape[0]
-        # One cos/sin call for every rotation channel; constants stay (1, 3) rows that broadcast.
-        angles = ch[:, self._rot_channels]
-        cos, sin = np.cos(angles).T[:, :, None], np.sin(angles).T[:, :, None]
-        identity = [np.eye(3)[i][None] for i in range(3)]
-        rot: dict[int, list] = {}
-        pos: dict[int, np.ndarray] = {}
-        for j in self.joints:
-            p = self.parent[j]
-            parent_cols = rot[p] if p >= 0 else identity
-            cols = list(parent_cols) if self.pre[j] is None else self._times(parent_cols, self.pre[j])
-            for slot, axis in self._slots[j]:
-                c, s = cos[slot], sin[slot]
-                a, b = self._OTHER[axis]
-                cols[a], cols[b] = c * cols[a] + s * cols[b], c * cols[b] - s * cols[a]
-            if self.pre[j] is not None:
-                cols = self._times(cols, self.pre[j].T)
-            rot[j] = cols
-            vec = self.offsets[j][None]
-            if self.trans[j]:
-                vec = np.repeat(vec, B, axis=0)
-                for ci, axis in self.trans[j]:
-                    vec[:, axis] += ch[:, ci]
-            if p < 0:
-                pos[j] = np.broadcast_to(vec, (B, 3))   # a root's offset is in world coordinates
-                continue
-            frame = cols if self.own[j] else parent_cols
-            pos[j] = pos[p] + frame[0] * vec[:, 0:1] + frame[1] * vec[:, 1:2] + frame[2] * vec[:, 2:3]
-        return np.stack([np.broadcast_to(pos[k], (B, 3)) for k in self.keypoints], axis=1)
-
-
-class _KeypointKinematics:
-    """Forward kinematics and position Jacobian of a few keypoint joints, vectorised over joints.
-
-    ``Skeleton.forward``/``jacobian`` compute all J joints and all C channels with Python loops over
-    joints and channels; the image term needs only the K keypoints, their ancestors and the channels
-    θ drives, and is evaluated thousands of times per sequence. This evaluates the same kinematics
-    (``R_j = R_parent C_j M_j(θ) C_jᵀ``, ``p_j = p_parent + (R_j | R_parent) · offset_j``, rotation
-    axes outermost first) with all joints batched: world rotations by pointer jumping (⌈log2 depth⌉
-    batched products instead of one per tree level), positions as one product of the rotated
-    offsets with the 0/1 ancestry matrix, and the Jacobian as ``axis_c × (p_k − pivot_c)`` for all
-    (keypoint, channel) pairs at once. A test checks it against the skeleton's own kinematics.
-
-    ``keypoints (K,)`` joint indices; ``channels (n,)`` channel indices to differentiate.
-    """
-
-    def __init__(self, skeleton, keypoints: np.ndarray, channels: np.ndarray):
-        parents = np.asarray(skeleton.parents)
-        keep = set()
-        for k in keypoints:
-            j = int(k)
-            while j >= 0 and j not in keep:
-                keep.add(j)
-                j = int(parents[j])
-        joints = np.array(sorted(keep))                       # topological: parents first
-        local = {int(j): i for i, j in enumerate(joints)}
-        n_j = len(joints)
-        self.parent = np.array([local.get(int(parents[j]), -1) for j in joints])
-        depth = np.zeros(n_j, dtype=int)
-        for i in range(1, n_j):
-            depth[i] = depth[self.parent[i]] + 1 if self.parent[i] >= 0 else 0
-        self.offsets = np.asarray(skeleton.offsets)[joints]
-        self.own = np.asarray(skeleton.offset_in_own_frame)[joints].astype(bool)
-        self.pre = np.asarray(skeleton.pre_rotation)[joints]
-        self.n_channels = len(skeleton.channels)
-
-        # Rotation slots: joint i's rotations in composition order, padded with a zero angle.
-        kinds = {(c.joint, c.kind): ci for ci, c in enumerate(skeleton.channels)}
-        n_slots = max(1, max(len(skeleton.rotation_order[j]) for j in joints))
-        self.slot_channel = np.full((n_j, n_slots), self.n_channels)   # index n_channels = constant 0
-        self.slot_axis = np.zeros((n_j, n_slots), dtype=int)
-        for i, j in enumerate(joints):
-            for s, a in enumerate(skeleton.rotation_order[j]):
-                self.slot_channel[i, s] = kinds[(int(j), "r" + a)]
-                self.slot_axis[i, s] = "xyz".index(a)
-        self.skew = np.array([_skew(a) for a in range(3)])[self.slot_axis]          # (n_j, S, 3, 3)
-        self.skew2 = self.skew @ self.skew
-        trans = [(local[c.joint], ci, "xyz".index(c.kind[1])) for ci, c in enumerate(skeleton.channels)
-                 if c.kind[0] == "t" and c.joint in local]
-        self.trans = np.array(trans, dtype=int).reshape(-1, 3)
-
-        # Which keypoint each differentiated channel moves: k must be in the subtree of its joint.
-        self.key_local = np.array([local[int(k)] for k in keypoints])
-        ancestors = np.zeros((len(keypoints), n_j), dtype=bool)
-        for row, i in enumerate(self.key_local):
-            while i >= 0:
-                ancestors[row, i] = True
-                i = self.parent[i]
-        slot_of = {int(self.slot_channel[i, s]): (i, s) for i in range(n_j) for s in range(n_slots)
-                   if self.slot_channel[i, s] < self.n_channels}
-        trans_of = {int(ci): (i, a) for i, ci, a in self.trans}
-        chan = np.asarray(channels)
-        self.rot_cols = np.array([c for c, ci in enumerate(chan) if int(ci) in slot_of], dtype=int)
-        self.rot_joint = np.array([slot_of[int(chan[c])][0] for c in self.rot_cols], dtype=int)
-        self.rot_slot = np.array([slot_of[int(chan[c])][1] for c in self.rot_cols], dtype=int)
-        self.rot_mask = ancestors[:, self.rot_joint]                                   # (K, n_rot)
-        self.trans_cols = np.array([c for c, ci in enumerate(chan) if int(ci) in trans_of], dtype=int)
-        self.trans_joint = np.array([trans_of[int(chan[c])][0] for c in self.trans_cols], dtype=int)
-        self.trans_axis = np.array([trans_of[int(chan[c])][1] for c in self.trans_cols], dtype=int)
-        self.trans_mask = ancestors[:, self.trans_joint]
-        self.n_out = len(chan)
-        # Index arrays of the hot path, so that it does plain fancy indexing instead of np.where /
-        # take_along_axis (whose per-call overhead dominated the single-frame Jacobian). Index n_j
-        # is an identity rotation standing in for the root's missing parent.
-        self._joint_range = np.arange(n_j)
-        anc = np.r_[np.where(self.parent >= 0, self.parent, n_j), n_j]
-        # World rotations by pointer jumping: after step s every joint holds the product of the local
-        # rotations of its 2^s nearest ancestors-or-self, so log2(depth) batched products replace
-        # one per tree level.
-        self._jumps = []
-        while len(self._jumps) == 0 or 2 ** len(self._jumps) <= depth.max():
-            self._jumps.append(anc)
-            anc = anc[anc]
-        # The frame of each joint's offset: its own, its parent's, or the world's for the root.
-        self._frame = np.where(self.own & (self.parent >= 0), np.arange(n_j), self._jumps[0][:n_j])
-        # Positions are sums of the rotated offsets over ancestors-or-self: one matrix product.
-        self._ancestry = np.zeros((n_j, n_j))
-        for i in range(n_j):
-            a = i
-            while a >= 0:
-                self._ancestry[i, a] = 1.0
-                a = self.parent[a]
-        j = self.rot_joint
-        self._rot_parent = self.parent[j]             # −1, the root's, indexes the identity at n_j
-        self._rot_pivot = np.where(self.own[j] & (self.parent[j] >= 0), self.parent[j], j)
-        # The (keypoint, rotation channel) pairs where the channel moves the keypoint: the only nonzero
-        # rotation entries of the Jacobian (a keypoint has a few ancestors, so most pairs are not).
-        self._pair_key, self._pair_rot = np.nonzero(self.rot_mask)
-        self._pair_col = self.rot_cols[self._pair_rot]
-        self._pair_pivot = self._rot_pivot[self._pair_rot]
-        j = self.trans_joint
-        # A translation moves along a world axis (root), its own frame's or its parent's axis.
-        self._trans_frame = np.where(self.parent[j] < 0, -1, np.where(self.own[j], j, self.parent[j]))
-        # Constants of the hot path, hoisted out of it (single-point calls are dominated by per-op costs).
-        self._eye = np.eye(3)
-        self._pre_t = np.swapaxes(self.pre, -1, -2)
-        # The first slot's axis comes from the constant pre-rotation; later ones from a flat gather of
-        # column slot_axis of each joint's partial product (B, n_j * 9).
-        self._axes0 = self._pre_t[self._joint_range, self.slot_axis[:, 0]]
-        self._axis_gather = (9 * self._joint_range[:, None] + 3 * np.arange(3)[None, :])[None] \
-            + self.slot_axis.T[:, :, None]                                            # (S, n_j, 3)
-
-    def _world(self, ch: np.ndarray, axes: bool):
-        """World rotations ``(B, n_j + 1, 3, 3)`` (the last an identity), joint positions ``(B, n_j, 3)``
-        and, with ``axes``, each rotation slot's axis in its joint's partial frame ``(B, n_j, S, 3)``."""
-        B, n_j = ch.shape[0], len(self.parent)
-        padded = np.zeros((B, self.n_channels + 1))
-        padded[:, :-1] = ch
-        angle = padded[:, self.slot_channel]                                           # (B, n_j, S)
-        s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-        elem = self._eye + s * self.skew + (1 - c) * self.skew2                        # (B, n_j, S, 3, 3)
-        # Partial products C R_1 … R_s: column a_{s+1} of the s-th is the local axis of slot s+1.
-        n_slots = elem.shape[2]
-        local_axes = None
-        if axes:
-            local_axes = np.empty((B, n_j, n_slots, 3))
-            local_axes[:, :, 0] = self._axes0
-        partial = self.pre @ elem[:, :, 0]
-        for slot in range(1, n_slots):
-            if axes:
-                local_axes[:, :, slot] = partial.reshape(B, -1)[:, self._axis_gather[slot]]
-            partial = partial @ elem[:, :, slot]
-        vec = np.empty((B, n_j, 3))
-        vec[:] = self.offsets
-        if len(self.trans):
-            vec[:, self.trans[:, 0], self.trans[:, 2]] += ch[:, self.trans[:, 1]]
-        rot = np.empty((B, n_j + 1, 3, 3))
-        rot[:, n_j] = self._eye
-        rot[:, :n_j] = partial @ self._pre_t
-        for anc in self._jumps:
-            rot = rot[:, anc] @ rot
-        pos = self._ancestry @ (rot[:, self._frame] @ vec[..., None])[..., 0]         # (B, n_j, 3)
-        return rot, pos, local_axes
-
-    def positions(self, ch: np.ndarray) -> np.ndarray:
-        """ch (B, C) -> keypoint positions (B, K, 3); for small B cheaper than :class:`_ColumnKinematics`
-        (fewer numpy calls), for large B dearer (stacked 3x3 products)."""
-        return self._world(ch, axes=False)[1][:, self.key_local]
-
-    def jacobian(self, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ch (B, C) -> keypoint positions (B, K, 3) and their derivatives d/d channels (B, K, 3, n)."""
-        rot, pos, local_axes = self._world(ch, axes=True)
-        B = ch.shape[0]
-        key_pos = pos[:, self.key_local]
-        jac = np.zeros((B, len(self.key_local), 3, self.n_out))
-        if len(self.rot_cols):
-            # The axis of a rotation channel in world coordinates, and the point it turns about.
-            axis = (rot[:, self._rot_parent] @ local_axes[:, self.rot_joint, self.rot_slot, :, None])[..., 0]
-            a = axis[:, self._pair_rot]                                                    # (B, P, 3)
-            arm = key_pos[:, self._pair_key] - pos[:, self._pair_pivot]                    # (B, P, 3)
-            cross = np.empty((arm.shape[1], B, 3))                                         # (P, B, 3)
-            cross[..., 0] = (a[..., 1] * arm[..., 2] - a[..., 2] * arm[..., 1]).T
-            cross[..., 1] = (a[..., 2] * arm[..., 0] - a[..., 0] * arm[..., 2]).T
-            cross[..., 2] = (a[..., 0] * arm[..., 1] - a[..., 1] * arm[..., 0]).T
-            jac[:, self._pair_key, :, self._pair_col] = cross
-        if len(self.trans_cols):
-            col = rot[:, self._trans_frame, :, self.trans_axis]                            # (n, B, 3)
-            jac[..., self.trans_cols] = col.transpose(1, 2, 0)[:, None] * self.trans_mask[None, :, None, :]
-        return key_pos, jac
 
 
 class PosePrior:
@@ -439,9 +183,6 @@ class ReprojectionLikelihood:
         the :class:`ParameterLayout` of θ (default: ``[G, y]`` with no latent block).
     """
 
-    # Batches up to this size take _KeypointKinematics.positions, larger ones _ColumnKinematics.
-    _SMALL_BATCH: ClassVar[int] = 32
-
     def __init__(self, skeleton, layout, camera, keypoint_indices, uv, confidence, sigma: float = 3.0,
                  robust: float | None = None, params: ParameterLayout | None = None):
         n_pose = len(layout.pose_names)
@@ -495,9 +236,8 @@ class ReprojectionLikelihood:
         self._gauss_rows = np.repeat(np.sqrt(2 * self._gauss[2]), 2)[:, None]   # √(2w) per residual row
         key = tuple(self.joint_index.tolist())
         if self.n_visible and key not in self._kinematics:
-            self._kinematics[key] = (_KeypointKinematics(self.skeleton, self.joint_index, self._chan),
-                                     _ColumnKinematics(self.skeleton, self.joint_index))
-        self._kin, self._positions = self._kinematics.get(key, (None, None))
+            self._kinematics[key] = KeypointKinematics(self.skeleton, self.joint_index, self._chan)
+        self._kin = self._kinematics.get(key)
 
     def with_observations(self, uv, confidence) -> ReprojectionLikelihood:
         """The same term for another frame of the same keypoints, ``uv (K, 2)``, ``confidence (K,)``.
@@ -528,13 +268,6 @@ class ReprojectionLikelihood:
         value = -self.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))
         return value, self.confidence * (nu + 2) / (2 * (nu * s2 + sq))
 
-    def _keypoint_positions(self, channels) -> np.ndarray:
-        """``(B, K, 3)`` from ``(B, C)`` channels, by whichever kinematics is cheaper at this B: at 16
-        walkers the stacked products cost 0.4x the column updates, at 64 1.1-1.7x (walk, golf;
-        ``benchmarks/bench_fk.py``)."""
-        kinematics = self._kin if len(channels) <= self._SMALL_BATCH else self._positions
-        return kinematics.positions(channels)
-
     def logp(self, theta) -> float:
         return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
 
@@ -542,7 +275,7 @@ class ReprojectionLikelihood:
         thetas = _as_thetas(thetas, self.dim)
         if self.n_visible == 0:
             return np.zeros(len(thetas))
-        residual = self.uv - self.camera.project(self._keypoint_positions(self.channels(thetas)))
+        residual = self.uv - self.camera.project(self._kin.positions(self.channels(thetas)))
         value, _ = self._weights(np.sum(residual ** 2, axis=-1))
         return value.sum(axis=-1)
 
@@ -593,7 +326,7 @@ class ReprojectionLikelihood:
         theta = _as_theta(theta, self.dim)
         if self.n_visible == 0:
             return np.zeros((0, 2))
-        return self.uv - self.camera.project(self._keypoint_positions(self.channels(theta[None]))[0])
+        return self.uv - self.camera.project(self._kin.positions(self.channels(theta[None]))[0])
 
 
 def per_root_channel(value, name: str) -> np.ndarray:

@@ -14,8 +14,6 @@ from sgprob.densities import (
     ReprojectionLikelihood,
     RootDrift,
     SecondOrderDynamics,
-    _ColumnKinematics,
-    _KeypointKinematics,
     dynamics_sigmas,
     frame_layout,
 )
@@ -26,14 +24,17 @@ from sgprob.logdensity import (
     check_gradient_batch,
 )
 from sgprob.mocap import PoseLayout, read_amc, read_asf, read_bvh
+from sgprob.mocap.keypoints import KeypointKinematics
 from sgprob.models import PPCA, SGPLVM
 from sgprob.observations import PAPER_KEYPOINTS
 
 WALK_KEYPOINTS = PAPER_KEYPOINTS["walk"]
-# The lwrist keypoint lies on the axis of its own ry channel: that gradient component is zero up to round-off
-# (~1e-10 against components of order 1), which the default atol (1e-6) would count as a 1e-4 relative
-# error. With 1e-4 a near-zero component may still be off by only 1e-9 absolute under the 1e-5 bound.
-IMAGE_GRAD_ATOL = 1e-4
+# The lwrist keypoint lies on the axis of its own ry channel: that gradient component is zero, and its central
+# difference is round-off of logp over the step (measured: 7.5e-9 with the compiled kinematics, whose positions
+# move by a few ulps as the channel turns), which the default atol (1e-6) would count as a 1e-2 relative error.
+# With 1e-3 a near-zero component may be off by 1e-8 absolute under the 1e-5 bound; that the component is zero
+# is checked exactly by the Jacobian tests against the skeleton's kinematics (1e-12).
+IMAGE_GRAD_ATOL = 1e-3
 
 
 @pytest.fixture(scope="module", params=["walk", "golf"])
@@ -66,12 +67,11 @@ def test_keypoint_kinematics_match_the_skeleton(scene):
     rng = np.random.default_rng(5)
     ch = channels[:4] + 0.2 * rng.standard_normal(channels[:4].shape)
     chan = rng.permutation(skeleton.n_channels)[: skeleton.n_channels // 2]
-    kin = _KeypointKinematics(skeleton, kidx, chan)
+    kin = KeypointKinematics(skeleton, kidx, chan)
     positions, jac = kin.jacobian(ch)
     ref_positions, ref_jac = skeleton.jacobian(ch)
     np.testing.assert_allclose(positions, ref_positions[:, kidx], atol=1e-12)
     np.testing.assert_allclose(jac, ref_jac[:, kidx][..., chan], atol=1e-12)
-    np.testing.assert_allclose(_ColumnKinematics(skeleton, kidx).positions(ch), positions, atol=1e-12)
     np.testing.assert_allclose(kin.positions(ch), positions, atol=1e-12)
 
 
@@ -105,10 +105,6 @@ def test_reprojection_gradient_and_batch(scene, robust):
     assert np.all(lik.logp_and_grad(theta)[1][params.slices["x"]] == 0)
     thetas = np.array([_theta(layout, channels, t, latent=[0.0, 0.0]) for t in range(0, 12, 3)])
     assert check_batch_consistency(lik, thetas) < 1e-9
-    # A batch past _SMALL_BATCH takes the other kinematics; single points the small-batch one.
-    large = np.repeat(thetas, 10, axis=0) + 0.05 * rng.standard_normal((40, lik.dim))
-    assert len(large) > lik._SMALL_BATCH
-    assert check_batch_consistency(lik, large) < 1e-9
     values, grads = lik.logp_and_grad_batch(thetas)
     for b, th in enumerate(thetas):
         v, g = lik.logp_and_grad(th)

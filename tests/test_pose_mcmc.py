@@ -13,8 +13,6 @@ from scipy.stats import binom
 from sgprob.densities import (
     FramePosterior,
     PosePrior,
-    _ColumnKinematics,
-    _KeypointKinematics,
 )
 from sgprob.errors import InputError
 from sgprob.inference import convergence, mcmc
@@ -29,6 +27,7 @@ from sgprob.logdensity import (
     check_gradient_batch,
 )
 from sgprob.mocap import read_bvh
+from sgprob.mocap.keypoints import KeypointKinematics
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.resources_path import resource_path
 from sgprob.training import train_prior
@@ -81,10 +80,12 @@ def test_fast_kinematics_with_pre_rotations_and_translations(motion):
     skel = type(sk).from_arrays(arrays)
     idx = [skel.index(k) for k in KEYPOINTS]
     ch = motion.channels[:30] + 0.1 * rng.standard_normal(motion.channels[:30].shape)
-    kin = _ColumnKinematics(skel, idx)
+    kin = KeypointKinematics(skel, idx, np.arange(skel.n_channels))
     np.testing.assert_allclose(kin.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
-    small = _KeypointKinematics(skel, idx, np.arange(skel.n_channels))
-    np.testing.assert_allclose(small.positions(ch), skel.forward(ch)[:, idx], atol=1e-12)
+    positions, jac = kin.jacobian(ch)
+    ref_positions, ref_jac = skel.jacobian(ch)
+    np.testing.assert_allclose(positions, ref_positions[:, idx], atol=1e-12)
+    np.testing.assert_allclose(jac, ref_jac[:, idx], atol=1e-12)
 
 
 def test_delta_density_jacobian_and_gradient(frame):

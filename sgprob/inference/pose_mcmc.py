@@ -34,8 +34,8 @@ default; the MAP tracker maximises a tempered objective (``MapConfig.variance_we
 tracks better, but that is not the posterior of the model, and only the true posterior is calibrated.
 
 The batched log density is the FramePosterior's own ``logp_batch``, whose image term evaluates the keypoints'
-forward kinematics as per-joint column updates vectorised over walkers (``densities._ColumnKinematics``); the
-Hamiltonian move's batched gradient is :class:`_DeltaDensity`'s ``logp_and_grad_batch``.
+compiled forward kinematics (:class:`sgprob.mocap.keypoints.KeypointKinematics`); the Hamiltonian move's
+batched gradient is :class:`_DeltaDensity`'s ``logp_and_grad_batch``.
 """
 
 from __future__ import annotations
@@ -408,7 +408,7 @@ class StudentIndependenceMove(emcee.moves.Move):
 
     The proposals do not depend on the walkers' positions, so the move draws them for ``block_steps``
     steps at once and evaluates their log density in one batched call (emcee's ``compute_log_prob``,
-    vectorised): a small call's cost is dominated by the per-joint Python overhead of the kinematics.
+    vectorised): a small call's cost is dominated by numpy's per-call overhead.
     Only the accept/reject is done step by step.
     The chain is the one per-step proposals would give; only the order of the random draws differs.
     Proposals left over when the run stops are discarded. Draws come from emcee's RandomState.
