@@ -64,6 +64,18 @@ def test_result_bookkeeping(gauss6_result):
     assert q.shape == (2, 6) and np.all(q[0] < q[1])
 
 
+@pytest.mark.parametrize("largest_tau_then, stops_at", [(1.52, 150), (1.9, 200)])
+def test_run_length_asks_the_largest_tau_to_be_stable(monkeypatch, largest_tau_then, stops_at):
+    """The rule: longer than tau_factor·τ_i for every i, and the largest τ changed by < tau_rtol since the last
+    check. A small τ that jumps by 30 % does not hold the run; the largest moving by 20 % does."""
+    estimates = {100: np.array([1.0, 1.5]), 150: np.array([1.3, largest_tau_then])}
+    monkeypatch.setattr(mcmc, "thinned_time", lambda chain, previous: estimates.get(len(chain), estimates[150]))
+    target = correlated_gaussian(2, seed=3)
+    res = mcmc.run(mcmc.init(target, target.mean, rng=0), target, min_steps=100, max_steps=400, check_every=50,
+                   tau_factor=50.0, tau_rtol=0.1)
+    assert res.converged and res.n_steps == stops_at
+
+
 def test_integrated_time_equals_emcees_estimator():
     rng = np.random.default_rng(0)
     x = np.cumsum(rng.standard_normal((700, 8, 3)), axis=0) * 0.1 + rng.standard_normal((700, 8, 3))

@@ -96,15 +96,16 @@ class KeypointKinematics:
 
 
 @numba.njit(cache=True)
-def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes):
+def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, want_axes):
     """One walker's world rotations ``rot (n_j + 1, 3, 3)`` (the last the identity), joint positions
-    ``pos (n_j + 1, 3)`` (the last the origin) and every rotation slot's world axis ``axes (n_j, S, 3)``."""
+    ``pos (n_j + 1, 3)`` (the last the origin) and, with ``want_axes``, every rotation slot's world axis
+    ``axes (n_j, S, 3)``."""
     n_j, n_slots = slot_channel.shape
     rot[n_j] = 0.0
     for a in range(3):
         rot[n_j, a, a] = 1.0
     pos[n_j] = 0.0
-    partial = np.empty((3, 3))
+    partial, local = np.empty((3, 3)), np.empty((3, 3))
     vec = np.empty(3)
     for i in range(n_j):
         p = parent[i]
@@ -114,10 +115,11 @@ def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, tran
             if c < 0:
                 continue
             a = slot_axis[i, s]
-            # The slot's axis, column a of C R_1 … R_{s−1}, taken to the world by the parent's rotation.
-            for r in range(3):
-                axes[i, s, r] = (rot[p, r, 0] * partial[0, a] + rot[p, r, 1] * partial[1, a]
-                                 + rot[p, r, 2] * partial[2, a])
+            if want_axes:
+                # The slot's axis, column a of C R_1 … R_{s−1}, taken to the world by the parent's rotation.
+                for r in range(3):
+                    axes[i, s, r] = (rot[p, r, 0] * partial[0, a] + rot[p, r, 1] * partial[1, a]
+                                     + rot[p, r, 2] * partial[2, a])
             b, d = (a + 1) % 3, (a + 2) % 3
             sin, cos = np.sin(ch[c]), np.cos(ch[c])
             for r in range(3):
@@ -127,10 +129,10 @@ def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, tran
         # R_i = R_parent · (C M Cᵀ)
         for r in range(3):
             for k in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += rot[p, r, m] * _local_entry(partial, pre, i, m, k)
-                rot[i, r, k] = acc
+                local[r, k] = partial[r, 0] * pre[i, k, 0] + partial[r, 1] * pre[i, k, 1] + partial[r, 2] * pre[i, k, 2]
+        for r in range(3):
+            for k in range(3):
+                rot[i, r, k] = rot[p, r, 0] * local[0, k] + rot[p, r, 1] * local[1, k] + rot[p, r, 2] * local[2, k]
         vec[:] = offsets[i]
         for t in range(trans.shape[0]):
             if trans[t, 0] == i:
@@ -140,19 +142,13 @@ def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, tran
             pos[i, r] = pos[p, r] + rot[f, r, 0] * vec[0] + rot[f, r, 1] * vec[1] + rot[f, r, 2] * vec[2]
 
 
-@numba.njit(cache=True, inline="always")
-def _local_entry(partial, pre, i, m, k):
-    """Entry (m, k) of ``partial · preᵀ`` (the joint's local rotation C M Cᵀ)."""
-    return partial[m, 0] * pre[i, k, 0] + partial[m, 1] * pre[i, k, 1] + partial[m, 2] * pre[i, k, 2]
-
-
 @numba.njit(cache=True)
 def _positions(ch, key, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans):
     B, n_j, n_slots = ch.shape[0], slot_channel.shape[0], slot_channel.shape[1]
     out = np.empty((B, key.shape[0], 3))
     rot, pos, axes = np.empty((n_j + 1, 3, 3)), np.empty((n_j + 1, 3)), np.empty((n_j, n_slots, 3))
     for w in range(B):
-        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes)
+        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, False)
         for k in range(key.shape[0]):
             out[w, k] = pos[key[k]]
     return out
@@ -166,7 +162,7 @@ def _jacobian(ch, key, rot_pairs, trans_pairs, n_out, parent, offsets, offset_fr
     jac = np.zeros((B, key.shape[0], 3, n_out))
     rot, pos, axes = np.empty((n_j + 1, 3, 3)), np.empty((n_j + 1, 3)), np.empty((n_j, n_slots, 3))
     for w in range(B):
-        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes)
+        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, True)
         for k in range(key.shape[0]):
             out[w, k] = pos[key[k]]
         for q in range(rot_pairs.shape[0]):
