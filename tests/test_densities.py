@@ -105,6 +105,9 @@ def test_reprojection_gradient_and_batch(scene, robust):
     assert np.all(lik.logp_and_grad(theta)[1][params.slices["x"]] == 0)
     thetas = np.array([_theta(layout, channels, t, latent=[0.0, 0.0]) for t in range(0, 12, 3)])
     assert check_batch_consistency(lik, thetas) < 1e-9
+    # A batch of particle-filter size as well (before 2026-12-24 it took other kinematics).
+    large = np.repeat(thetas, 10, axis=0) + 0.05 * rng.standard_normal((40, lik.dim))
+    assert check_batch_consistency(lik, large) < 1e-9
     values, grads = lik.logp_and_grad_batch(thetas)
     for b, th in enumerate(thetas):
         v, g = lik.logp_and_grad(th)
