@@ -19,6 +19,7 @@ import numpy as np
 
 from sgprob.camera import Camera
 from sgprob.data import find_trial
+from sgprob.image_term import reprojection
 from sgprob.mocap import read_amc, read_asf
 from sgprob.mocap.keypoints import KeypointKinematics
 from sgprob.observations import PAPER_KEYPOINTS
@@ -61,11 +62,11 @@ def main() -> None:
     print(f"forward target <= 20 ms: {'met' if med <= 0.020 else 'NOT met'} ({med * 1e3:.2f} ms)")
     keypoint_batches(sk, channels, args.repeats)
     projection_batches(sk, channels, args.repeats)
+    image_term_batches(sk, channels, args.repeats)
 
 
 def projection_batches(sk, channels, repeats: int) -> None:
-    """``Camera.project`` of the walk's 9 keypoints per batch size, against ``cv2.projectPoints`` (which it
-    calls only for cameras with lens distortion)."""
+    """``Camera.project`` (compiled) of the walk's 9 keypoints per batch size, against ``cv2.projectPoints``."""
     keypoints = [sk.index(name) for name in PAPER_KEYPOINTS["walk"]]
     points = sk.forward(channels)[:, keypoints]
     camera = Camera.preset("side", points, sk)
@@ -74,11 +75,11 @@ def projection_batches(sk, channels, repeats: int) -> None:
         pts = points[:batch]
         flat = np.ascontiguousarray(pts.reshape(-1, 3))
         number = max(1, 2000 // batch)
-        t_numpy, _ = bench(lambda pts=pts: camera.project(pts), repeats, number)
+        t_project, _ = bench(lambda pts=pts: camera.project(pts), repeats, number)
         t_cv2, _ = bench(lambda flat=flat: cv2.projectPoints(flat, camera.rvec, camera.tvec, camera.K, camera.dist),
                          repeats, number)
-        print(f"  B = {batch:5d}: Camera.project {t_numpy * 1e3:7.3f}  cv2.projectPoints {t_cv2 * 1e3:7.3f}  "
-              f"cv2 / numpy {t_cv2 / t_numpy:5.2f}")
+        print(f"  B = {batch:5d}: Camera.project {t_project * 1e3:7.3f}  cv2.projectPoints {t_cv2 * 1e3:7.3f}  "
+              f"cv2 / Camera.project {t_cv2 / t_project:5.2f}")
 
 
 def keypoint_batches(sk, channels, repeats: int) -> None:
@@ -99,6 +100,37 @@ def keypoint_batches(sk, channels, repeats: int) -> None:
         print(f"  B = {batch:5d}: positions {t_pos * 1e3:7.3f} (Skeleton.forward {t_fwd * 1e3:7.3f}, "
               f"{t_fwd / t_pos:5.1f}x)  Jacobian {t_jac * 1e3:7.3f} (Skeleton.jacobian {t_skj * 1e3:7.3f}, "
               f"{t_skj / t_jac:5.1f}x)")
+
+
+def image_term_batches(sk, channels, repeats: int) -> None:
+    """The image term's value and gradient (the walk's 9 keypoints, all channels, σ = 3 px) in one compiled pass
+    (:func:`sgprob.image_term.reprojection`), per batch size, against the chain it replaced (the baseline, in the
+    same process): the compiled kinematic Jacobian, :meth:`Camera.project_jacobian` and two einsums."""
+    keypoints = [sk.index(name) for name in PAPER_KEYPOINTS["walk"]]
+    kin = KeypointKinematics(sk, keypoints, np.arange(sk.n_channels))
+    camera = Camera.preset("side", sk.forward(channels)[:, keypoints], sk)
+    uv = camera.project(sk.forward(channels[0])[keypoints]) + 2.0
+    conf = np.ones(len(keypoints))
+
+    def chain(ch):
+        positions, dpos = kin.jacobian(ch)
+        projected, dproj = camera.project_jacobian(positions)
+        residual = uv - projected
+        d_pos = np.einsum("bka,bkac->bkc", residual * (conf / 9.0)[:, None], dproj)
+        return -np.sum(conf * np.sum(residual ** 2, axis=-1), axis=-1) / 18.0, np.einsum("bkc,bkcn->bn", d_pos, dpos)
+
+    value, grad, _ = reprojection(kin, camera, channels[:64], uv, conf, 3.0, None, True)
+    ref_value, ref_grad = chain(channels[:64])
+    assert np.allclose(value, ref_value, rtol=1e-10) and np.allclose(grad, ref_grad, rtol=1e-8, atol=1e-8), \
+        "the compiled image term and the Jacobian chain disagree"
+    print(f"image term value and gradient, {len(keypoints)} keypoints: median ms per call")
+    for batch in (1, 16, 1024):
+        ch = channels[:batch]
+        number = max(1, 2000 // batch)
+        t_fused, _ = bench(lambda ch=ch: reprojection(kin, camera, ch, uv, conf, 3.0, None, True), repeats, number)
+        t_chain, _ = bench(lambda ch=ch: chain(ch), repeats, number)
+        print(f"  B = {batch:5d}: compiled pass {t_fused * 1e3:7.3f}  Jacobian chain {t_chain * 1e3:7.3f}  "
+              f"{t_chain / t_fused:5.1f}x")
 
 
 if __name__ == "__main__":

@@ -15,9 +15,10 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from os import PathLike
-from typing import Any, ClassVar
+from typing import Any
 
 import cv2
+import numba
 import numpy as np
 
 from .errors import FormatError, InputError
@@ -106,12 +107,10 @@ class Camera:
         object.__setattr__(self, "_R", R)
         coefficients = np.zeros(8)
         coefficients[: dist.shape[0]] = dist
-        object.__setattr__(self, "_dist8", tuple(float(v) for v in coefficients))
-        object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])))
-
-    # Points from which project() evaluates the undistorted pinhole model in numpy rather than with cv2:
-    # the two cost the same near 72 points (benchmarks/bench_fk.py's projection rows).
-    _NUMPY_MIN_POINTS: ClassVar[int] = 72
+        intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        for arr in (coefficients, intrinsics):
+            arr.setflags(write=False)
+        object.__setattr__(self, "_projection", (R, self.tvec, intrinsics, coefficients, bool(np.any(coefficients))))
 
     @property
     def R(self) -> np.ndarray:
@@ -143,8 +142,7 @@ class Camera:
         return pts
 
     def project(self, points) -> np.ndarray:
-        """Project world points (metres) to pixels as ``cv2.projectPoints`` does (it is called when the camera
-        has lens distortion; without, the same pinhole model is evaluated in numpy).
+        """Project world points (metres) to pixels as ``cv2.projectPoints`` does (a test checks it to 1e-9 px).
 
         Args:
             points: (..., 3) world coordinates.
@@ -152,27 +150,8 @@ class Camera:
             (..., 2) pixel coordinates ``(u, v)``.
         """
         pts = self._points(points)
-        if not any(self._dist8) and pts.size >= 3 * self._NUMPY_MIN_POINTS:
-            # The pinhole model in numpy: what cv2.projectPoints computes without distortion, 1.3-4.7x faster for
-            # batches of 16-1024 frames (benchmarks/bench_fk.py); cv2 is faster for a few points.
-            x, y, _, _ = self._normalised(pts)
-            fx, fy, cx, cy = self._intrinsics
-            return np.stack([fx * x + cx, fy * y + cy], axis=-1)
-        flat = np.ascontiguousarray(pts.reshape(-1, 3))
-        if flat.shape[0] == 0:
-            return np.zeros(pts.shape[:-1] + (2,))
-        uv, _ = cv2.projectPoints(flat, self.rvec, self.tvec, self.K, self.dist)
+        uv, _ = _project(np.ascontiguousarray(pts.reshape(-1, 3)), *self.projection_arrays, False)
         return uv.reshape(pts.shape[:-1] + (2,))
-
-    def _normalised(self, pts: np.ndarray):
-        """Normalised image coordinates ``x = X_c/Z_c``, ``y = Y_c/Z_c`` of world points ``(..., 3)``, ``1/Z_c``
-        and where ``Z_c != 0`` (OpenCV divides by 1 instead of 0; the same convention keeps every path in
-        agreement)."""
-        Xc = pts @ self._R.T + self.tvec
-        z = Xc[..., 2]
-        nonzero = z != 0
-        inv_z = 1.0 / np.where(nonzero, z, 1.0)
-        return Xc[..., 0] * inv_z, Xc[..., 1] * inv_z, inv_z, nonzero
 
     def project_jacobian(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Project world points and differentiate the pixels with respect to the points, analytically.
@@ -184,40 +163,14 @@ class Camera:
             ``J[..., i, k] = d uv_i / d X_k`` in pixels per metre.
         """
         pts = self._points(points)
-        x, y, inv_z, nonzero = self._normalised(pts)
-        fx, fy, cx, cy = self._intrinsics
-        # d(x, y) / d Xc; with the z == 0 convention the derivative is that of (Xc0, Xc1) / 1.
-        B = np.zeros(pts.shape[:-1] + (2, 3))
-        B[..., 0, 0] = inv_z
-        B[..., 1, 1] = inv_z
-        B[..., 0, 2] = np.where(nonzero, -x * inv_z, 0.0)
-        B[..., 1, 2] = np.where(nonzero, -y * inv_z, 0.0)
-        uv = np.empty(pts.shape[:-1] + (2,))
-        k1, k2, p1, p2, k3, k4, k5, k6 = self._dist8
-        if not any(self._dist8):
-            # No distortion (the usual case, and the tracker's hot path): the general expressions below
-            # reduce to these exactly (rad = 1, drad = 0, and d(uv)/d(xd, yd) = diag(fx, fy)).
-            uv[..., 0] = fx * x + cx
-            uv[..., 1] = fy * y + cy
-            B[..., 0, :] *= fx
-            B[..., 1, :] *= fy
-            return uv, B @ self._R
-        r2 = x * x + y * y
-        num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
-        rad = num / den
-        drad = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
-        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        uv[..., 0] = fx * xd + cx
-        uv[..., 1] = fy * yd + cy
-        # d(xd, yd) / d(x, y), scaled by the focal lengths.
-        A = np.empty(pts.shape[:-1] + (2, 2))
-        A[..., 0, 0] = fx * (rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x)
-        A[..., 0, 1] = fx * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
-        A[..., 1, 0] = fy * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
-        A[..., 1, 1] = fy * (rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x)
-        return uv, A @ B @ self._R
+        uv, jac = _project(np.ascontiguousarray(pts.reshape(-1, 3)), *self.projection_arrays, True)
+        return uv.reshape(pts.shape[:-1] + (2,)), jac.reshape(pts.shape[:-1] + (2, 3))
+
+    @property
+    def projection_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(R (3, 3), tvec (3,), (fx, fy, cx, cy), dist (8,), distorted)``: the arguments of
+        :func:`project_point`, for compiled code that projects points itself."""
+        return self._projection
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -526,3 +479,58 @@ def _describe(value) -> str:
     if isinstance(value, list):
         return "a list"
     return type(value).__name__
+
+
+@numba.njit(cache=True)
+def project_point(points, n, R, t, intrinsics, dist, distorted, uv, jac, want_jac):
+    """Pixels ``uv[n] (2,)`` of the world point ``points[n] (3,)`` and, with ``want_jac``, ``jac[n] (2, 3)`` =
+    d uv / d point (pixels per metre), with OpenCV's model: a point at camera depth 0 is divided by 1.
+
+    Compiled, and called point by point, so that compiled terms of the posterior (``sgprob.image_term``)
+    project with the same code as :meth:`Camera.project`; ``R, t, intrinsics, dist, distorted`` are
+    :attr:`Camera.projection_arrays`.
+    """
+    px, py, pz = points[n, 0], points[n, 1], points[n, 2]
+    xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
+    yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
+    zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+    inv_z = 1.0 / zc if zc != 0.0 else 1.0
+    x, y = xc * inv_z, yc * inv_z
+    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
+    if not distorted:
+        uv[n, 0] = fx * x + cx
+        uv[n, 1] = fy * y + cy
+        a00, a01, a10, a11 = fx, 0.0, 0.0, fy
+    else:
+        k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
+        r2 = x * x + y * y
+        num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        rad = num / den
+        uv[n, 0] = fx * (x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)) + cx
+        uv[n, 1] = fy * (y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y) + cy
+        # d(pixels) / d(x, y)
+        drad = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
+        a00 = fx * (rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x)
+        a01 = fx * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
+        a10 = fy * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
+        a11 = fy * (rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x)
+    if want_jac:
+        # d(x, y) / d(camera point) is [[1/z, 0, −x/z], [0, 1/z, −y/z]] (0 in the last column at z = 0), then R.
+        bx = -x * inv_z if zc != 0.0 else 0.0
+        by = -y * inv_z if zc != 0.0 else 0.0
+        m00, m01, m02 = a00 * inv_z, a01 * inv_z, a00 * bx + a01 * by
+        m10, m11, m12 = a10 * inv_z, a11 * inv_z, a10 * bx + a11 * by
+        for c in range(3):
+            jac[n, 0, c] = m00 * R[0, c] + m01 * R[1, c] + m02 * R[2, c]
+            jac[n, 1, c] = m10 * R[0, c] + m11 * R[1, c] + m12 * R[2, c]
+
+
+@numba.njit(cache=True)
+def _project(points, R, t, intrinsics, dist, distorted, want_jac):
+    n_points = points.shape[0]
+    uv = np.empty((n_points, 2))
+    jac = np.empty((n_points if want_jac else 0, 2, 3))
+    for n in range(n_points):
+        project_point(points, n, R, t, intrinsics, dist, distorted, uv, jac, want_jac)
+    return uv, jac

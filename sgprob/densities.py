@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sgprob.errors import InputError
+from sgprob.image_term import reprojection
 from sgprob.logdensity import LogDensity, ParameterLayout, logp_and_grad_batch
 from sgprob.logdensity import as_theta as _as_theta
 from sgprob.logdensity import as_thetas as _as_thetas
@@ -230,10 +231,6 @@ class ReprojectionLikelihood:
         self.uv = uv[keep]
         self.confidence = conf[keep]
         self.n_visible = int(keep.sum())
-        # The Gaussian's weights do not depend on θ: computed once per frame instead of per evaluation.
-        s2 = self.sigma ** 2
-        self._gauss = (-self.confidence, 2 * s2, self.confidence / (2 * s2))
-        self._gauss_rows = np.repeat(np.sqrt(2 * self._gauss[2]), 2)[:, None]   # √(2w) per residual row
         key = tuple(self.joint_index.tolist())
         if self.n_visible and key not in self._kinematics:
             self._kinematics[key] = KeypointKinematics(self.skeleton, self.joint_index, self._chan)
@@ -257,16 +254,10 @@ class ReprojectionLikelihood:
         out[..., self._chan] = thetas[..., self._gy]
         return out
 
-    def _weights(self, sq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-keypoint log density ``(…, K)`` and ``−d logp / d(|r|²)`` (``(…, K)``, or ``(K,)`` that
-        broadcasts against it) from squared residuals."""
-        if self.robust is None:
-            neg_conf, two_s2, w = self._gauss
-            return neg_conf * sq / two_s2, w
-        s2 = self.sigma ** 2
-        nu = self.robust
-        value = -self.confidence * (nu + 2) / 2 * np.log1p(sq / (nu * s2))
-        return value, self.confidence * (nu + 2) / (2 * (nu * s2 + sq))
+    def _terms(self, thetas, want_grad: bool):
+        """Compiled value ``(B,)``, channel gradient ``(B, 6+D)`` and weights ``−d logp / d|r|²`` ``(B, K)``."""
+        return reprojection(self._kin, self.camera, self.channels(thetas), self.uv, self.confidence, self.sigma,
+                            self.robust, want_grad)
 
     def logp(self, theta) -> float:
         return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
@@ -275,28 +266,21 @@ class ReprojectionLikelihood:
         thetas = _as_thetas(thetas, self.dim)
         if self.n_visible == 0:
             return np.zeros(len(thetas))
-        residual = self.uv - self.camera.project(self._kin.positions(self.channels(thetas)))
-        value, _ = self._weights(np.sum(residual ** 2, axis=-1))
-        return value.sum(axis=-1)
+        return self._terms(thetas, want_grad=False)[0]
 
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
         value, grad = self.logp_and_grad_batch(_as_theta(theta, self.dim)[None])
         return float(value[0]), grad[0]
 
     def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
-        """Values ``(B,)`` and gradients ``(B, dim)`` of many parameter vectors in one kinematics call."""
+        """Values ``(B,)`` and gradients ``(B, dim)`` of many parameter vectors in one compiled pass
+        (:func:`sgprob.image_term.reprojection`)."""
         thetas = _as_thetas(thetas, self.dim)
         grad = np.zeros(thetas.shape)
         if self.n_visible == 0:
             return np.zeros(len(thetas)), grad
-        positions, dpos = self._kin.jacobian(self.channels(thetas))         # (B,K,3), (B,K,3,6+D)
-        projected, dproj = self.camera.project_jacobian(positions)          # (B,K,2), (B,K,2,3)
-        residual = self.uv - projected
-        value, w = self._weights(np.sum(residual ** 2, axis=-1))
-        # d logp / d projected = 2 w r (w = −d logp / d|r|², r = u − P).
-        d_pos = np.einsum("bka,bkac->bkc", 2 * w[..., None] * residual, dproj)  # (B, K, 3)
-        grad[:, self._gy] = np.einsum("bkc,bkcn->bn", d_pos, dpos)
-        return value.sum(axis=-1), grad
+        value, grad[:, self._gy], _ = self._terms(thetas, want_grad=True)
+        return value, grad
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
         """``(logp, grad (dim,), curvature (dim, dim))`` with the Gauss-Newton curvature
@@ -308,18 +292,16 @@ class ReprojectionLikelihood:
         curvature = np.zeros((self.dim, self.dim))
         if self.n_visible == 0:
             return 0.0, grad, curvature
+        value, grad_gy, w = self._terms(theta[None], want_grad=True)
+        grad[self._gy] = grad_gy[0]
         positions, dpos = self._kin.jacobian(self.channels(theta[None]))
-        projected, dproj = self.camera.project_jacobian(positions[0])        # (K, 2), (K, 2, 3)
+        _, dproj = self.camera.project_jacobian(positions[0])                 # (K, 2, 3)
         jac = (dproj @ dpos[0]).reshape(2 * self.n_visible, -1)              # (2K, 6+D)
-        residual = self.uv - projected
-        value, w = self._weights(np.sum(residual ** 2, axis=-1))
-        grad[self._gy] = (2 * w[:, None] * residual).ravel() @ jac
-        rows = self._gauss_rows if self.robust is None else np.repeat(np.sqrt(2 * w), 2)[:, None]
-        weighted = rows * jac
+        weighted = np.repeat(np.sqrt(2 * w[0]), 2)[:, None] * jac
         # G and y are the leading, adjacent blocks of θ (_blocks checks it), so _gy is a slice.
         block = slice(0, len(self._gy))
         curvature[block, block] = weighted.T @ weighted
-        return float(value.sum()), grad, curvature
+        return float(value[0]), grad, curvature
 
     def residuals(self, theta) -> np.ndarray:
         """``(K_visible, 2)`` pixel residuals ``u − P(p)`` at θ (for diagnostics)."""

@@ -29,9 +29,9 @@ def _points(rng, shape) -> np.ndarray:
     return rng.normal(0.0, 0.8, size=shape + (3,))
 
 
-@pytest.mark.parametrize("shape", [(7, 5), (30, 5)])   # below and above Camera._NUMPY_MIN_POINTS
+@pytest.mark.parametrize("shape", [(7, 5), (30, 5)])
 @pytest.mark.parametrize("dist_name", list(DISTORTIONS))
-def test_numpy_projection_equals_cv2(dist_name, shape):
+def test_compiled_projection_equals_cv2(dist_name, shape):
     rng = np.random.default_rng(0)
     cam = _camera(DISTORTIONS[dist_name])
     pts = _points(rng, shape)
@@ -49,7 +49,7 @@ def test_projection_at_and_behind_the_camera_plane_equals_cv2(dist_name):
     # No rotation, so that the camera depth of the first two points is exactly 0.
     cam = Camera(K=_camera(None).K, rvec=np.zeros(3), tvec=np.array([0.1, -0.2, 4.0]), dist=DISTORTIONS[dist_name])
     in_camera = np.array([[0.3, 0.2, 0.0], [-0.1, 0.4, 0.0], [0.2, -0.3, -2.0], [0.05, 0.1, 3.0]])
-    pts = np.tile(in_camera - cam.tvec, (Camera._NUMPY_MIN_POINTS // 4 + 1, 1))
+    pts = in_camera - cam.tvec
     ref, _ = cv2.projectPoints(pts, cam.rvec, cam.tvec, cam.K, DISTORTIONS[dist_name])
     np.testing.assert_allclose(cam.project(pts), ref.reshape(-1, 2), rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(cam.project_jacobian(pts)[0], ref.reshape(-1, 2), rtol=1e-12, atol=1e-9)

@@ -18,6 +18,7 @@ from sgprob.densities import (
     frame_layout,
 )
 from sgprob.errors import InputError
+from sgprob.image_term import reprojection
 from sgprob.logdensity import (
     check_batch_consistency,
     check_gradient,
@@ -113,6 +114,41 @@ def test_reprojection_gradient_and_batch(scene, robust):
         v, g = lik.logp_and_grad(th)
         assert values[b] == pytest.approx(v, rel=1e-12)
         np.testing.assert_allclose(grads[b], g, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("robust", [None, 4.0])
+@pytest.mark.parametrize("distorted", [False, True])
+def test_compiled_image_term_equals_the_numpy_chain(scene, robust, distorted):
+    """sgprob.image_term against the same term formed from the tested pieces: the kinematic Jacobian, the
+    camera's projection Jacobian (checked against cv2 and finite differences) and the noise density."""
+    skeleton, _, camera, kidx, channels = scene
+    if distorted:
+        camera = Camera(K=camera.K, rvec=camera.rvec, tvec=camera.tvec, dist=[0.1, -0.05, 0.01, 0.002, 0.03],
+                        image_size=camera.image_size)
+    rng = np.random.default_rng(7)
+    ch = channels[:6] + 0.1 * rng.standard_normal(channels[:6].shape)
+    uv = _observe(skeleton, camera, kidx, channels, 2) + rng.normal(0.0, 20.0, (len(kidx), 2))
+    conf = rng.uniform(0.3, 1.0, len(kidx))
+    chan = rng.permutation(skeleton.n_channels)[: 2 * skeleton.n_channels // 3]
+    kin = KeypointKinematics(skeleton, kidx, chan)
+    value, grad, weight = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=True)
+
+    positions, dpos = kin.jacobian(ch)
+    projected, dproj = camera.project_jacobian(positions)
+    residual = uv - projected
+    sq = np.sum(residual ** 2, axis=-1)
+    if robust is None:
+        ref_value, ref_weight = -conf * sq / 18.0, np.broadcast_to(conf / 18.0, sq.shape)
+    else:
+        ref_value = -conf * (robust + 2) / 2 * np.log1p(sq / (robust * 9.0))
+        ref_weight = conf * (robust + 2) / (2 * (robust * 9.0 + sq))
+    ref_grad = np.einsum("bka,bkac,bkcn->bn", 2 * ref_weight[..., None] * residual, dproj, dpos)
+    np.testing.assert_allclose(value, ref_value.sum(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(weight, ref_weight, rtol=1e-12)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9 * np.abs(ref_grad).max())
+    only_value, no_grad, _ = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=False)
+    np.testing.assert_array_equal(only_value, value)
+    assert no_grad.shape == (len(ch), 0)
 
 
 def test_student_t_is_robust_to_an_outlier(scene):

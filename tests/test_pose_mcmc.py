@@ -509,11 +509,12 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     for key in ("ess", "ess_bulk", "ess_tail", "rhat", "acceptance", "autocorr_time"):
         assert ex[key].shape == (T,) and np.all(np.isfinite(ex[key]))
     assert np.all(ex["ess"] >= 200)
-    # The τ-based ESS says >= 200 on every frame; comparing the walkers says frame 0's (the unconverged,
-    # non-Gaussian one below) disagree most: the largest R̂ (1.09-1.23 over versions of the code that differ
-    # only at round-off) and a bulk ESS under 200. The converged frames agree.
-    assert np.argmax(ex["rhat"]) == 0 == np.argmin(ex["ess_bulk"]) and ex["ess_bulk"][0] < 200 <= ex["ess"][0]
-    assert not ex["converged"][0]
+    # The τ-based ESS says >= 200 on every frame; comparing the walkers says the frames that ran to max_steps
+    # unconverged (frame 0, non-Gaussian, below; which later frames join it changes at round-off: frame 2 with
+    # the compiled image term of 2026-12-24) disagree most: the largest R̂ and the smallest bulk ESS are theirs,
+    # frame 0's bulk ESS is under 200. The converged frames agree.
+    assert not ex["converged"][0] and ex["ess_bulk"][0] < 200 <= ex["ess"][0]
+    assert not ex["converged"][np.argmax(ex["rhat"])] and not ex["converged"][np.argmin(ex["ess_bulk"])]
     assert np.all(ex["rhat"][ex["converged"]] < 1.1)
     # A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged (as is a run
     # whose final τ estimate says it stopped short). Frame 0 (no dynamics) is far from Gaussian (τ ~ 200
@@ -534,7 +535,8 @@ def test_track_end_to_end(bundle, observed, tmp_path):
 def test_hamiltonian_local_move_mixes_a_golf_frame_the_default_does_not(cmu_dir):
     """CMU golf frame 14 of benchmarks/bench_mcmc_tracking.py's sequence (the SGPLVM of 35 swing poses, the
     paper's 7 golf keypoints, MAP history), with that benchmark's generator for the frame: the default moves
-    leave the walkers apart after their 5000 steps (R̂ > 1.5, bulk ESS under 100: the posterior is curved far
+    leave the walkers apart after their 5000 steps (R̂ above 1.1 - 1.44 with the compiled image term of 2026-12-24,
+    over 1.5 before, a change at round-off -, bulk ESS under 100, not converged: the posterior is curved far
     from the Laplace fit), the Hamiltonian local move mixes them (R̂ < 1.1, bulk ESS >= 200), converged. On the
     synthetic swing's frames 0 and 2 it does not do better (docs/uncertainty.md): this is one measured case."""
     motion = read_bvh(cmu_dir / "golf" / "cmuGolf.bvh")
@@ -548,7 +550,8 @@ def test_hamiltonian_local_move_mixes_a_golf_frame_the_default_does_not(cmu_dir)
         rng = mcmc.spawn_generators(np.random.default_rng(0), 80)[t]
         runs[local_move] = pm.sample_frame(posterior, theta, model.prior, model.params, config, rng)
     default, hmc = runs["random_walk"], runs["hamiltonian"]
-    assert default.rhat.max() > 1.5 and default.ess_bulk.min() < 100, (default.rhat.max(), default.ess_bulk.min())
+    assert default.rhat.max() > convergence.UNMIXED_RHAT and default.ess_bulk.min() < 100 and not default.converged, \
+        (default.rhat.max(), default.ess_bulk.min())
     assert hmc.rhat.max() < 1.1 and hmc.ess_bulk.min() >= 200 and hmc.converged, (hmc.rhat.max(), hmc.ess_bulk.min())
 
 

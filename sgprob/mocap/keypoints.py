@@ -18,7 +18,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["KeypointKinematics"]
+__all__ = ["KeypointKinematics", "rotation_derivative", "translation_derivative", "world_frames"]
 
 
 class KeypointKinematics:
@@ -83,6 +83,13 @@ class KeypointKinematics:
         return (self._parent, self._offsets, self._offset_frame, self._pre, self._slot_channel, self._slot_axis,
                 self._trans)
 
+    @property
+    def tables(self) -> tuple:
+        """The arguments of the compiled kernels after the channels: ``(key, rotation pairs, translation
+        pairs, n_out, parent, offsets, offset frames, pre-rotations, slot channels, slot axes,
+        translations)``, for compiled terms built on :func:`world_frames` (``sgprob.image_term``)."""
+        return (self._key, self._rot, self._trans_pairs, self.n_out) + self._arrays()
+
     def positions(self, channels) -> np.ndarray:
         """``channels (B, C)`` -> keypoint positions ``(B, K, 3)``."""
         ch = np.ascontiguousarray(channels, dtype=float)
@@ -92,11 +99,11 @@ class KeypointKinematics:
         """``channels (B, C)`` -> keypoint positions ``(B, K, 3)`` and their derivatives with respect to the
         differentiated channels ``(B, K, 3, n)``."""
         ch = np.ascontiguousarray(channels, dtype=float)
-        return _jacobian(ch, self._key, self._rot, self._trans_pairs, self.n_out, *self._arrays())
+        return _jacobian(ch, *self.tables)
 
 
 @numba.njit(cache=True)
-def _world(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, want_axes):
+def world_frames(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, want_axes):
     """One walker's world rotations ``rot (n_j + 1, 3, 3)`` (the last the identity), joint positions
     ``pos (n_j + 1, 3)`` (the last the origin) and, with ``want_axes``, every rotation slot's world axis
     ``axes (n_j, S, 3)``."""
@@ -148,7 +155,7 @@ def _positions(ch, key, parent, offsets, offset_frame, pre, slot_channel, slot_a
     out = np.empty((B, key.shape[0], 3))
     rot, pos, axes = np.empty((n_j + 1, 3, 3)), np.empty((n_j + 1, 3)), np.empty((n_j, n_slots, 3))
     for w in range(B):
-        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, False)
+        world_frames(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, False)
         for k in range(key.shape[0]):
             out[w, k] = pos[key[k]]
     return out
@@ -162,24 +169,40 @@ def _jacobian(ch, key, rot_pairs, trans_pairs, n_out, parent, offsets, offset_fr
     jac = np.zeros((B, key.shape[0], 3, n_out))
     rot, pos, axes = np.empty((n_j + 1, 3, 3)), np.empty((n_j + 1, 3)), np.empty((n_j, n_slots, 3))
     for w in range(B):
-        _world(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, True)
+        world_frames(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, True)
         for k in range(key.shape[0]):
             out[w, k] = pos[key[k]]
         for q in range(rot_pairs.shape[0]):
-            k, j, s, col = rot_pairs[q, 0], rot_pairs[q, 1], rot_pairs[q, 2], rot_pairs[q, 3]
-            # A joint whose offset is in its own frame turns about its parent's position.
-            pivot = parent[j] if offset_frame[j] == j else j
-            ax = axes[j, s]
-            arm0 = pos[key[k], 0] - pos[pivot, 0]
-            arm1 = pos[key[k], 1] - pos[pivot, 1]
-            arm2 = pos[key[k], 2] - pos[pivot, 2]
-            jac[w, k, 0, col] = ax[1] * arm2 - ax[2] * arm1
-            jac[w, k, 1, col] = ax[2] * arm0 - ax[0] * arm2
-            jac[w, k, 2, col] = ax[0] * arm1 - ax[1] * arm0
+            k, col = rot_pairs[q, 0], rot_pairs[q, 3]
+            rotation_derivative(rot_pairs[q], key, parent, offset_frame, pos, axes, jac[w, k, :, col])
         for q in range(trans_pairs.shape[0]):
-            k, j, a, col = trans_pairs[q, 0], trans_pairs[q, 1], trans_pairs[q, 2], trans_pairs[q, 3]
-            # A root translates along the world's axis, other joints along their offset frame's.
-            f = offset_frame[j]
-            for r in range(3):
-                jac[w, k, r, col] = rot[f, r, a]
+            k, col = trans_pairs[q, 0], trans_pairs[q, 3]
+            translation_derivative(trans_pairs[q], offset_frame, rot, jac[w, k, :, col])
     return out, jac
+
+
+@numba.njit(cache=True)
+def rotation_derivative(pair, key, parent, offset_frame, pos, axes, out):
+    """``out (3,)``: the derivative of keypoint k's position with respect to a rotation channel, ``axis × (p_k −
+    pivot)``, for a row ``pair = (k, joint, slot, column)`` of the rotation pairs (world frames from
+    :func:`world_frames`)."""
+    k, j, s = pair[0], pair[1], pair[2]
+    # A joint whose offset is in its own frame turns about its parent's position.
+    pivot = parent[j] if offset_frame[j] == j else j
+    ax = axes[j, s]
+    arm0 = pos[key[k], 0] - pos[pivot, 0]
+    arm1 = pos[key[k], 1] - pos[pivot, 1]
+    arm2 = pos[key[k], 2] - pos[pivot, 2]
+    out[0] = ax[1] * arm2 - ax[2] * arm1
+    out[1] = ax[2] * arm0 - ax[0] * arm2
+    out[2] = ax[0] * arm1 - ax[1] * arm0
+
+
+@numba.njit(cache=True)
+def translation_derivative(pair, offset_frame, rot, out):
+    """``out (3,)``: the derivative of a keypoint's position with respect to a translation channel, for a row
+    ``pair = (k, joint, axis, column)`` of the translation pairs."""
+    # A root translates along the world's axis, other joints along their offset frame's.
+    f = offset_frame[pair[1]]
+    for r in range(3):
+        out[r] = rot[f, r, pair[2]]
