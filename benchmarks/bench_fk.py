@@ -119,7 +119,7 @@ def image_term_batches(sk, channels, repeats: int) -> None:
         d_pos = np.einsum("bka,bkac->bkc", residual * (conf / 9.0)[:, None], dproj)
         return -np.sum(conf * np.sum(residual ** 2, axis=-1), axis=-1) / 18.0, np.einsum("bkc,bkcn->bn", d_pos, dpos)
 
-    value, grad, _ = reprojection(kin, camera, channels[:64], uv, conf, 3.0, None, True)
+    value, grad, _, _ = reprojection(kin, camera, channels[:64], uv, conf, 3.0, None, True)
     ref_value, ref_grad = chain(channels[:64])
     assert np.allclose(value, ref_value, rtol=1e-10) and np.allclose(grad, ref_grad, rtol=1e-8, atol=1e-8), \
         "the compiled image term and the Jacobian chain disagree"

@@ -107,10 +107,9 @@ class Camera:
         object.__setattr__(self, "_R", R)
         coefficients = np.zeros(8)
         coefficients[: dist.shape[0]] = dist
-        intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-        for arr in (coefficients, intrinsics):
-            arr.setflags(write=False)
-        object.__setattr__(self, "_projection", (R, self.tvec, intrinsics, coefficients, bool(np.any(coefficients))))
+        projection = np.r_[R.ravel(), self.tvec, K[0, 0], K[1, 1], K[0, 2], K[1, 2], coefficients,
+                           float(np.any(coefficients))]
+        object.__setattr__(self, "_projection", tuple(float(v) for v in projection))
 
     @property
     def R(self) -> np.ndarray:
@@ -150,7 +149,7 @@ class Camera:
             (..., 2) pixel coordinates ``(u, v)``.
         """
         pts = self._points(points)
-        uv, _ = _project(np.ascontiguousarray(pts.reshape(-1, 3)), *self.projection_arrays, False)
+        uv, _ = _project(np.ascontiguousarray(pts.reshape(-1, 3)), self.projection_parameters, False)
         return uv.reshape(pts.shape[:-1] + (2,))
 
     def project_jacobian(self, points) -> tuple[np.ndarray, np.ndarray]:
@@ -163,13 +162,13 @@ class Camera:
             ``J[..., i, k] = d uv_i / d X_k`` in pixels per metre.
         """
         pts = self._points(points)
-        uv, jac = _project(np.ascontiguousarray(pts.reshape(-1, 3)), *self.projection_arrays, True)
+        uv, jac = _project(np.ascontiguousarray(pts.reshape(-1, 3)), self.projection_parameters, True)
         return uv.reshape(pts.shape[:-1] + (2,)), jac.reshape(pts.shape[:-1] + (2, 3))
 
     @property
-    def projection_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-        """``(R (3, 3), tvec (3,), (fx, fy, cx, cy), dist (8,), distorted)``: the arguments of
-        :func:`project_point`, for compiled code that projects points itself."""
+    def projection_parameters(self) -> tuple[float, ...]:
+        """25 numbers for compiled code that projects points itself (:func:`project_point`): R row by row (9),
+        tvec (3), fx, fy, cx, cy, the 8 distortion coefficients and 1.0 if any is non-zero (else 0.0)."""
         return self._projection
 
     # ------------------------------------------------------------------ construction
@@ -481,56 +480,65 @@ def _describe(value) -> str:
     return type(value).__name__
 
 
-@numba.njit(cache=True)
-def project_point(points, n, R, t, intrinsics, dist, distorted, uv, jac, want_jac):
-    """Pixels ``uv[n] (2,)`` of the world point ``points[n] (3,)`` and, with ``want_jac``, ``jac[n] (2, 3)`` =
-    d uv / d point (pixels per metre), with OpenCV's model: a point at camera depth 0 is divided by 1.
+@numba.njit(cache=True, inline="always")
+def project_point(camera, x_w, y_w, z_w, want_jac):
+    """Pixels ``(u, v)`` of the world point ``(x_w, y_w, z_w)`` and, with ``want_jac``, ``d(u, v) / d point`` (pixels
+    per metre; zeros otherwise), as ``(u, v, j00, j01, j02, j10, j11, j12)``, with OpenCV's model: a point at camera
+    depth 0 is divided by 1. ``camera`` is :attr:`Camera.projection_parameters`.
 
-    Compiled, and called point by point, so that compiled terms of the posterior (``sgprob.image_term``)
-    project with the same code as :meth:`Camera.project`; ``R, t, intrinsics, dist, distorted`` are
-    :attr:`Camera.projection_arrays`.
+    Compiled and called point by point, so that compiled terms of the posterior (``sgprob.image_term``) project
+    with the same code as :meth:`Camera.project`. Numbers in, numbers out, inlined into its caller: array
+    arguments would have their reference counts changed at every call, and a call between compiled functions
+    costs several times the arithmetic (4.4x for a batch of points, measured).
     """
-    px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-    xc = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
-    yc = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
-    zc = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+    xc = camera[0] * x_w + camera[1] * y_w + camera[2] * z_w + camera[9]
+    yc = camera[3] * x_w + camera[4] * y_w + camera[5] * z_w + camera[10]
+    zc = camera[6] * x_w + camera[7] * y_w + camera[8] * z_w + camera[11]
     inv_z = 1.0 / zc if zc != 0.0 else 1.0
     x, y = xc * inv_z, yc * inv_z
-    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
-    if not distorted:
-        uv[n, 0] = fx * x + cx
-        uv[n, 1] = fy * y + cy
+    fx, fy, cx, cy = camera[12], camera[13], camera[14], camera[15]
+    if camera[24] == 0.0:
+        u, v = fx * x + cx, fy * y + cy
         a00, a01, a10, a11 = fx, 0.0, 0.0, fy
     else:
-        k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
+        k1, k2, p1, p2, k3, k4, k5, k6 = camera[16:24]
         r2 = x * x + y * y
         num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
         rad = num / den
-        uv[n, 0] = fx * (x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)) + cx
-        uv[n, 1] = fy * (y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y) + cy
+        u = fx * (x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)) + cx
+        v = fy * (y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y) + cy
         # d(pixels) / d(x, y)
         drad = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / (den * den)
         a00 = fx * (rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x)
         a01 = fx * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
         a10 = fy * (2 * x * y * drad + 2 * p1 * x + 2 * p2 * y)
         a11 = fy * (rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x)
-    if want_jac:
-        # d(x, y) / d(camera point) is [[1/z, 0, −x/z], [0, 1/z, −y/z]] (0 in the last column at z = 0), then R.
-        bx = -x * inv_z if zc != 0.0 else 0.0
-        by = -y * inv_z if zc != 0.0 else 0.0
-        m00, m01, m02 = a00 * inv_z, a01 * inv_z, a00 * bx + a01 * by
-        m10, m11, m12 = a10 * inv_z, a11 * inv_z, a10 * bx + a11 * by
-        for c in range(3):
-            jac[n, 0, c] = m00 * R[0, c] + m01 * R[1, c] + m02 * R[2, c]
-            jac[n, 1, c] = m10 * R[0, c] + m11 * R[1, c] + m12 * R[2, c]
+    if not want_jac:
+        return u, v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    # d(x, y) / d(camera point) is [[1/z, 0, −x/z], [0, 1/z, −y/z]] (0 in the last column at z = 0), then R.
+    bx = -x * inv_z if zc != 0.0 else 0.0
+    by = -y * inv_z if zc != 0.0 else 0.0
+    m00, m01, m02 = a00 * inv_z, a01 * inv_z, a00 * bx + a01 * by
+    m10, m11, m12 = a10 * inv_z, a11 * inv_z, a10 * bx + a11 * by
+    return (u, v,
+            m00 * camera[0] + m01 * camera[3] + m02 * camera[6],
+            m00 * camera[1] + m01 * camera[4] + m02 * camera[7],
+            m00 * camera[2] + m01 * camera[5] + m02 * camera[8],
+            m10 * camera[0] + m11 * camera[3] + m12 * camera[6],
+            m10 * camera[1] + m11 * camera[4] + m12 * camera[7],
+            m10 * camera[2] + m11 * camera[5] + m12 * camera[8])
 
 
 @numba.njit(cache=True)
-def _project(points, R, t, intrinsics, dist, distorted, want_jac):
+def _project(points, camera, want_jac):
     n_points = points.shape[0]
     uv = np.empty((n_points, 2))
     jac = np.empty((n_points if want_jac else 0, 2, 3))
     for n in range(n_points):
-        project_point(points, n, R, t, intrinsics, dist, distorted, uv, jac, want_jac)
+        u, v, j00, j01, j02, j10, j11, j12 = project_point(camera, points[n, 0], points[n, 1], points[n, 2], want_jac)
+        uv[n, 0], uv[n, 1] = u, v
+        if want_jac:
+            jac[n, 0, 0], jac[n, 0, 1], jac[n, 0, 2] = j00, j01, j02
+            jac[n, 1, 0], jac[n, 1, 1], jac[n, 1, 2] = j10, j11, j12
     return uv, jac

@@ -254,10 +254,11 @@ class ReprojectionLikelihood:
         out[..., self._chan] = thetas[..., self._gy]
         return out
 
-    def _terms(self, thetas, want_grad: bool):
-        """Compiled value ``(B,)``, channel gradient ``(B, 6+D)`` and weights ``−d logp / d|r|²`` ``(B, K)``."""
+    def _terms(self, thetas, want_grad: bool, want_jacobian: bool = False):
+        """Compiled value ``(B,)``, channel gradient ``(B, 6+D)``, weights ``−d logp / d|r|²`` ``(B, K)`` and
+        (``want_jacobian``) the pixels' channel Jacobian ``(B, K, 2, 6+D)``."""
         return reprojection(self._kin, self.camera, self.channels(thetas), self.uv, self.confidence, self.sigma,
-                            self.robust, want_grad)
+                            self.robust, want_grad, want_jacobian)
 
     def logp(self, theta) -> float:
         return float(self.logp_batch(_as_theta(theta, self.dim)[None])[0])
@@ -279,7 +280,7 @@ class ReprojectionLikelihood:
         grad = np.zeros(thetas.shape)
         if self.n_visible == 0:
             return np.zeros(len(thetas)), grad
-        value, grad[:, self._gy], _ = self._terms(thetas, want_grad=True)
+        value, grad[:, self._gy], _, _ = self._terms(thetas, want_grad=True)
         return value, grad
 
     def logp_grad_and_curvature(self, theta) -> tuple[float, np.ndarray, np.ndarray]:
@@ -292,12 +293,9 @@ class ReprojectionLikelihood:
         curvature = np.zeros((self.dim, self.dim))
         if self.n_visible == 0:
             return 0.0, grad, curvature
-        value, grad_gy, w = self._terms(theta[None], want_grad=True)
+        value, grad_gy, w, jac = self._terms(theta[None], want_grad=True, want_jacobian=True)
         grad[self._gy] = grad_gy[0]
-        positions, dpos = self._kin.jacobian(self.channels(theta[None]))
-        _, dproj = self.camera.project_jacobian(positions[0])                 # (K, 2, 3)
-        jac = (dproj @ dpos[0]).reshape(2 * self.n_visible, -1)              # (2K, 6+D)
-        weighted = np.repeat(np.sqrt(2 * w[0]), 2)[:, None] * jac
+        weighted = np.repeat(np.sqrt(2 * w[0]), 2)[:, None] * jac[0].reshape(2 * self.n_visible, -1)
         # G and y are the leading, adjacent blocks of θ (_blocks checks it), so _gy is a slice.
         block = slice(0, len(self._gy))
         curvature[block, block] = weighted.T @ weighted

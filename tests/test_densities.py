@@ -131,7 +131,8 @@ def test_compiled_image_term_equals_the_numpy_chain(scene, robust, distorted):
     conf = rng.uniform(0.3, 1.0, len(kidx))
     chan = rng.permutation(skeleton.n_channels)[: 2 * skeleton.n_channels // 3]
     kin = KeypointKinematics(skeleton, kidx, chan)
-    value, grad, weight = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=True)
+    value, grad, weight, pixel_jac = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=True,
+                                                  want_jacobian=True)
 
     positions, dpos = kin.jacobian(ch)
     projected, dproj = camera.project_jacobian(positions)
@@ -146,9 +147,11 @@ def test_compiled_image_term_equals_the_numpy_chain(scene, robust, distorted):
     np.testing.assert_allclose(value, ref_value.sum(axis=1), rtol=1e-12)
     np.testing.assert_allclose(weight, ref_weight, rtol=1e-12)
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9 * np.abs(ref_grad).max())
-    only_value, no_grad, _ = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=False)
+    ref_jac = np.einsum("bkac,bkcn->bkan", dproj, dpos)
+    np.testing.assert_allclose(pixel_jac, ref_jac, rtol=1e-9, atol=1e-9 * np.abs(ref_jac).max())
+    only_value, no_grad, _, no_jac = reprojection(kin, camera, ch, uv, conf, 3.0, robust, want_grad=False)
     np.testing.assert_array_equal(only_value, value)
-    assert no_grad.shape == (len(ch), 0)
+    assert no_grad.shape == (len(ch), 0) and no_jac.size == 0
 
 
 def test_student_t_is_robust_to_an_outlier(scene):

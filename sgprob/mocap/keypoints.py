@@ -18,7 +18,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["KeypointKinematics", "rotation_derivative", "translation_derivative", "world_frames"]
+__all__ = ["KeypointKinematics", "channel_derivatives", "world_frames"]
 
 
 class KeypointKinematics:
@@ -69,15 +69,29 @@ class KeypointKinematics:
         chan = np.asarray(channels)
         self.n_out = len(chan)
         rot_cols = [c for c, ci in enumerate(chan) if int(ci) in slot_of]
-        rot_joint = np.array([slot_of[int(chan[c])][0] for c in rot_cols], dtype=np.int64)
-        # One row per (keypoint, rotation channel that moves it): the only nonzero rotation entries.
-        self._rot = np.array([(k, slot_of[int(chan[c])][0], slot_of[int(chan[c])][1], c)
-                              for r, c in enumerate(rot_cols) for k in range(len(self._key))
-                              if ancestors[k, rot_joint[r]]], dtype=np.int64).reshape(-1, 4)
         trans_cols = [c for c, ci in enumerate(chan) if int(ci) in trans_of]
-        self._trans_pairs = np.array([(k, trans_of[int(chan[c])][0], trans_of[int(chan[c])][1], c)
-                                      for c in trans_cols for k in range(len(self._key))
-                                      if ancestors[k, trans_of[int(chan[c])][0]]], dtype=np.int64).reshape(-1, 4)
+        rot_rows, trans_rows, out_rows = [], [], []
+        for c in rot_cols:
+            j, s = slot_of[int(chan[c])]
+            # A joint whose offset is in its own frame turns about its parent's position.
+            pivot = self._parent[j] if self._offset_frame[j] == j else j
+            for k in range(len(self._key)):
+                if ancestors[k, j]:
+                    rot_rows.append((k, j, s, pivot))
+                    out_rows.append((k, c))
+        for c in trans_cols:
+            j, a = trans_of[int(chan[c])]
+            for k in range(len(self._key)):
+                if ancestors[k, j]:
+                    # A root translates along the world's axis, other joints along their offset frame's.
+                    trans_rows.append((k, self._offset_frame[j], a))
+                    out_rows.append((k, c))
+        # One row per (keypoint, channel that moves it), the only nonzero entries of the Jacobian: rotation pairs
+        # (keypoint, joint, slot, pivot), translation pairs (keypoint, frame, axis), and for both, in that order,
+        # where the derivative goes (keypoint, column).
+        self._rot = np.array(rot_rows, dtype=np.int64).reshape(-1, 4)
+        self._trans_pairs = np.array(trans_rows, dtype=np.int64).reshape(-1, 3)
+        self._pair_out = np.array(out_rows, dtype=np.int64).reshape(-1, 2)
 
     def _arrays(self):
         return (self._parent, self._offsets, self._offset_frame, self._pre, self._slot_channel, self._slot_axis,
@@ -86,9 +100,10 @@ class KeypointKinematics:
     @property
     def tables(self) -> tuple:
         """The arguments of the compiled kernels after the channels: ``(key, rotation pairs, translation
-        pairs, n_out, parent, offsets, offset frames, pre-rotations, slot channels, slot axes,
-        translations)``, for compiled terms built on :func:`world_frames` (``sgprob.image_term``)."""
-        return (self._key, self._rot, self._trans_pairs, self.n_out) + self._arrays()
+        pairs, pair outputs, n_out, parent, offsets, offset frames, pre-rotations, slot channels, slot axes,
+        translations)``, for compiled terms built on :func:`world_frames` and :func:`channel_derivatives`
+        (``sgprob.image_term``)."""
+        return (self._key, self._rot, self._trans_pairs, self._pair_out, self.n_out) + self._arrays()
 
     def positions(self, channels) -> np.ndarray:
         """``channels (B, C)`` -> keypoint positions ``(B, K, 3)``."""
@@ -102,21 +117,26 @@ class KeypointKinematics:
         return _jacobian(ch, *self.tables)
 
 
+# Kernels pass arrays to other compiled functions once per walker, not per joint, keypoint or pair: every such
+# call increments and decrements the arrays' reference counts (atomically), which cost 10x the arithmetic when a
+# projection was called per point.
 @numba.njit(cache=True)
 def world_frames(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, want_axes):
     """One walker's world rotations ``rot (n_j + 1, 3, 3)`` (the last the identity), joint positions
     ``pos (n_j + 1, 3)`` (the last the origin) and, with ``want_axes``, every rotation slot's world axis
     ``axes (n_j, S, 3)``."""
     n_j, n_slots = slot_channel.shape
-    rot[n_j] = 0.0
-    for a in range(3):
-        rot[n_j, a, a] = 1.0
-    pos[n_j] = 0.0
     partial, local = np.empty((3, 3)), np.empty((3, 3))
     vec = np.empty(3)
+    for r in range(3):
+        pos[n_j, r] = 0.0
+        for k in range(3):
+            rot[n_j, r, k] = 1.0 if r == k else 0.0
     for i in range(n_j):
         p = parent[i]
-        partial[:] = pre[i]
+        for r in range(3):
+            for k in range(3):
+                partial[r, k] = pre[i, r, k]
         for s in range(n_slots):
             c = slot_channel[i, s]
             if c < 0:
@@ -140,13 +160,34 @@ def world_frames(ch, parent, offsets, offset_frame, pre, slot_channel, slot_axis
         for r in range(3):
             for k in range(3):
                 rot[i, r, k] = rot[p, r, 0] * local[0, k] + rot[p, r, 1] * local[1, k] + rot[p, r, 2] * local[2, k]
-        vec[:] = offsets[i]
+        for r in range(3):
+            vec[r] = offsets[i, r]
         for t in range(trans.shape[0]):
             if trans[t, 0] == i:
                 vec[trans[t, 2]] += ch[trans[t, 1]]
         f = offset_frame[i]
         for r in range(3):
             pos[i, r] = pos[p, r] + rot[f, r, 0] * vec[0] + rot[f, r, 1] * vec[1] + rot[f, r, 2] * vec[2]
+
+
+@numba.njit(cache=True)
+def channel_derivatives(key, rot_pairs, trans_pairs, rot, pos, axes, out):
+    """``out (P, 3)``: for each (keypoint, channel) pair of the tables, rotation pairs first, the derivative of the
+    keypoint's position with respect to the channel: ``axis × (p_k − pivot)`` for a rotation, the frame's axis
+    for a translation (world frames from :func:`world_frames`)."""
+    n_rot = rot_pairs.shape[0]
+    for q in range(n_rot):
+        p, j, s, pivot = key[rot_pairs[q, 0]], rot_pairs[q, 1], rot_pairs[q, 2], rot_pairs[q, 3]
+        arm0 = pos[p, 0] - pos[pivot, 0]
+        arm1 = pos[p, 1] - pos[pivot, 1]
+        arm2 = pos[p, 2] - pos[pivot, 2]
+        out[q, 0] = axes[j, s, 1] * arm2 - axes[j, s, 2] * arm1
+        out[q, 1] = axes[j, s, 2] * arm0 - axes[j, s, 0] * arm2
+        out[q, 2] = axes[j, s, 0] * arm1 - axes[j, s, 1] * arm0
+    for q in range(trans_pairs.shape[0]):
+        f, a = trans_pairs[q, 1], trans_pairs[q, 2]
+        for r in range(3):
+            out[n_rot + q, r] = rot[f, r, a]
 
 
 @numba.njit(cache=True)
@@ -157,52 +198,26 @@ def _positions(ch, key, parent, offsets, offset_frame, pre, slot_channel, slot_a
     for w in range(B):
         world_frames(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, False)
         for k in range(key.shape[0]):
-            out[w, k] = pos[key[k]]
+            for r in range(3):
+                out[w, k, r] = pos[key[k], r]
     return out
 
 
 @numba.njit(cache=True)
-def _jacobian(ch, key, rot_pairs, trans_pairs, n_out, parent, offsets, offset_frame, pre, slot_channel, slot_axis,
-              trans):
+def _jacobian(ch, key, rot_pairs, trans_pairs, pair_out, n_out, parent, offsets, offset_frame, pre, slot_channel,
+              slot_axis, trans):
     B, n_j, n_slots = ch.shape[0], slot_channel.shape[0], slot_channel.shape[1]
     out = np.empty((B, key.shape[0], 3))
     jac = np.zeros((B, key.shape[0], 3, n_out))
     rot, pos, axes = np.empty((n_j + 1, 3, 3)), np.empty((n_j + 1, 3)), np.empty((n_j, n_slots, 3))
+    deriv = np.empty((pair_out.shape[0], 3))
     for w in range(B):
         world_frames(ch[w], parent, offsets, offset_frame, pre, slot_channel, slot_axis, trans, rot, pos, axes, True)
+        channel_derivatives(key, rot_pairs, trans_pairs, rot, pos, axes, deriv)
         for k in range(key.shape[0]):
-            out[w, k] = pos[key[k]]
-        for q in range(rot_pairs.shape[0]):
-            k, col = rot_pairs[q, 0], rot_pairs[q, 3]
-            rotation_derivative(rot_pairs[q], key, parent, offset_frame, pos, axes, jac[w, k, :, col])
-        for q in range(trans_pairs.shape[0]):
-            k, col = trans_pairs[q, 0], trans_pairs[q, 3]
-            translation_derivative(trans_pairs[q], offset_frame, rot, jac[w, k, :, col])
+            for r in range(3):
+                out[w, k, r] = pos[key[k], r]
+        for q in range(pair_out.shape[0]):
+            for r in range(3):
+                jac[w, pair_out[q, 0], r, pair_out[q, 1]] = deriv[q, r]
     return out, jac
-
-
-@numba.njit(cache=True)
-def rotation_derivative(pair, key, parent, offset_frame, pos, axes, out):
-    """``out (3,)``: the derivative of keypoint k's position with respect to a rotation channel, ``axis × (p_k −
-    pivot)``, for a row ``pair = (k, joint, slot, column)`` of the rotation pairs (world frames from
-    :func:`world_frames`)."""
-    k, j, s = pair[0], pair[1], pair[2]
-    # A joint whose offset is in its own frame turns about its parent's position.
-    pivot = parent[j] if offset_frame[j] == j else j
-    ax = axes[j, s]
-    arm0 = pos[key[k], 0] - pos[pivot, 0]
-    arm1 = pos[key[k], 1] - pos[pivot, 1]
-    arm2 = pos[key[k], 2] - pos[pivot, 2]
-    out[0] = ax[1] * arm2 - ax[2] * arm1
-    out[1] = ax[2] * arm0 - ax[0] * arm2
-    out[2] = ax[0] * arm1 - ax[1] * arm0
-
-
-@numba.njit(cache=True)
-def translation_derivative(pair, offset_frame, rot, out):
-    """``out (3,)``: the derivative of a keypoint's position with respect to a translation channel, for a row
-    ``pair = (k, joint, axis, column)`` of the translation pairs."""
-    # A root translates along the world's axis, other joints along their offset frame's.
-    f = offset_frame[pair[1]]
-    for r in range(3):
-        out[r] = rot[f, r, pair[2]]
