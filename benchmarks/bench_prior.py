@@ -94,6 +94,45 @@ def length_ratio(prior):
     return float(1 / np.sqrt(prior.gamma) / step)
 
 
+def numpy_predict_grad(prior, x):
+    """``SGPLVM.predict_grad`` as numpy computed it before it was compiled (2026-12-24): the baseline."""
+    XA, Kinv, KinvY, kxx = prior._XA, prior._Kinv, prior._KinvY, prior._kxx
+    k = prior.alpha * np.exp(-0.5 * prior.gamma * np.sum((x[:, None, :] - XA[None]) ** 2, axis=-1))
+    mean = prior.mean + k @ KinvY
+    kK = k @ Kinv
+    var = np.maximum(kxx - np.sum(kK * k, axis=1), 1e-12 * kxx)
+    dk = -prior.gamma * (x[:, None, :] - XA[None]) * k[..., None]                     # (B, M, q)
+    B, M, q = dk.shape
+    dmean = (np.swapaxes(dk, 1, 2).reshape(B * q, M) @ KinvY).reshape(B, q, -1).transpose(0, 2, 1)
+    return mean, var, dmean, -2.0 * (kK[:, None, :] @ dk)[:, 0]
+
+
+def prediction_cost(prior, repeats: int) -> None:
+    """Median µs per call of the compiled ``predict`` / ``predict_grad`` per batch size, against the numpy
+    version of ``predict_grad`` (same process; the results are checked to agree)."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for batch in (1, 16, 1000):
+        x = rng.normal(0.0, 0.7, (batch, prior.latent_dim))
+        for got, ref in zip(prior.predict_grad(x), numpy_predict_grad(prior, x)):
+            assert np.allclose(got, ref, rtol=1e-9, atol=1e-12), "compiled and numpy predictions disagree"
+        number = max(1, 4000 // batch)
+        cost = {}
+        for name, fn in (("predict", prior.predict), ("predict_grad", prior.predict_grad),
+                         ("numpy", lambda x: numpy_predict_grad(prior, x))):
+            times = []
+            for _ in range(repeats):
+                started = time.perf_counter()
+                for _ in range(number):
+                    fn(x)
+                times.append((time.perf_counter() - started) / number)
+            cost[name] = np.median(times) * 1e6
+        rows.append([str(batch), f"{cost['predict']:.1f}", f"{cost['predict_grad']:.1f}", f"{cost['numpy']:.1f}",
+                     f"{cost['numpy'] / cost['predict_grad']:.1f}x"])
+    table(f"SGPLVM prediction (golf, q = 2, M = {len(prior.active)}), median µs per call",
+          ["B", "predict", "predict_grad", "numpy predict_grad", "numpy / compiled"], rows)
+
+
 def table(title, header, rows):
     print(f"\n{title}")
     print("| " + " | ".join(header) + " |")
@@ -145,6 +184,7 @@ def main(argv=None):
           ["q", "SGPLVM", "PCA proj.", "PPCA argmin L"], short_rows)
     table(f"SGPLVM training time, seconds (median of {args.repeats})",
           ["data", "q", "N", "median", "min"], time_rows)
+    prediction_cost(fit(SGPLVM, g_train, 2)[0], max(args.repeats, 5))
     if args.quick:
         return
 

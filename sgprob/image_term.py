@@ -6,9 +6,11 @@ kinematics, the projection and the per-keypoint noise density. Formed as numpy a
 per-call cost that dominated the gradient of a 16-walker batch (0.45 of 1.07 ms). Here each walker's world
 frames come from :func:`~sgprob.mocap.keypoints.world_frames`, each keypoint is projected by
 :func:`~sgprob.camera.project_point`, and the derivative of the log density with respect to the keypoint's
-position, ``(2 w r)ᵀ dP/dp (3,)``, is pulled back at once onto the channels that move it: no Jacobian is
-stored. Tests check the result against the numpy chain of :meth:`KeypointKinematics.jacobian` and
-:meth:`Camera.project_jacobian`, and against finite differences.
+position, ``(2 w r)ᵀ dP/dp (3,)``, is pulled back at once onto the channels that move it (the (keypoint,
+channel) derivatives of :func:`~sgprob.mocap.keypoints.channel_derivatives`); the pixels' Jacobian is formed
+only when asked for (the Gauss-Newton curvature of the MAP search). Tests check the result against the numpy
+chain of :meth:`KeypointKinematics.jacobian` and :meth:`Camera.project_jacobian`, and against finite
+differences.
 """
 
 from __future__ import annotations
