@@ -77,9 +77,10 @@ def _reprojection(ch, uv, confidence, s2, nu, want_grad, want_jacobian, camera, 
             else:
                 value[w] -= c * (nu + 2) / 2 * np.log1p(sq / (nu * s2))
                 weight[w, k] = c * (nu + 2) / (2 * (nu * s2 + sq))
-            # d logp / d p_k = (2 w r)ᵀ dP/dp
-            for a in range(3):
-                d_pos[k, a] = 2 * weight[w, k] * (r0 * jac[k, 0, a] + r1 * jac[k, 1, a])
+            if want_grad:
+                # d logp / d p_k = (2 w r)ᵀ dP/dp
+                for a in range(3):
+                    d_pos[k, a] = 2 * weight[w, k] * (r0 * jac[k, 0, a] + r1 * jac[k, 1, a])
         if not want_grad:
             continue
         channel_derivatives(key, rot_pairs, trans_pairs, rot, pos, axes, deriv)

@@ -336,7 +336,8 @@ class SGPLVM(LatentPrior):
 
     def _compiled(self, x, want_grad: bool):
         # The prediction of a point or of 16 walkers (the MAP search, the Hamiltonian move) costs more in
-        # numpy's ~15 array operations than in arithmetic: compiled, it is one call (3x faster at B = 1-16).
+        # numpy's ~15 array operations than in arithmetic: compiled, it is one call (predict_grad 2.2-2.9x faster at
+        # B = 1-1000, benchmarks/bench_prior.py).
         return _predict(np.ascontiguousarray(x), self._XA, self._Kinv, self._KinvY, self.mean, self.alpha,
                         self.gamma, self._kxx, want_grad)
 
