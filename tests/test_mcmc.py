@@ -500,3 +500,23 @@ def test_tune_step_size_adapts_then_fixes_the_step():
         assert 0.65 < accepted < 0.95 and move.step_size == tuned, (first, accepted)
     with pytest.raises(InputError):
         mcmc.tune_step_size(state, white, move, 10, target_accept=1.0)
+
+
+def test_draw_metric_is_the_shrunk_covariance_of_the_draws():
+    """``factor`` is the symmetric square root of ``(1 − s) Σ̂ + s I`` for the draws' covariance Σ̂, and
+    ``mean`` their mean; on draws of a Gaussian both are within Monte Carlo error of its moments."""
+    target = correlated_gaussian(5, seed=1, cond=20)
+    chain = np.random.default_rng(0).multivariate_normal(target.mean, target.cov, size=(400, 10))
+    draws = chain.reshape(-1, 5)
+    for shrinkage in (0.05, 0.5, 1.0):
+        mean, factor = mcmc.draw_metric(chain, shrinkage)
+        np.testing.assert_allclose(factor, factor.T, atol=1e-12)
+        np.testing.assert_allclose(factor @ factor, (1 - shrinkage) * np.cov(draws.T) + shrinkage * np.eye(5),
+                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(mean, draws.mean(axis=0), atol=1e-12)
+    mean, factor = mcmc.draw_metric(chain, 0.05)
+    assert np.all(np.abs(mean - target.mean) < 5 * np.sqrt(np.diag(target.cov) / len(draws)))
+    np.testing.assert_allclose(factor @ factor, 0.95 * target.cov + 0.05 * np.eye(5), atol=0.1 * target.cov.max())
+    # Identical draws (a chain that never moved) still give an invertible factor: the shrinkage's.
+    _, still = mcmc.draw_metric(np.ones((20, 4, 3)), 0.05)
+    np.testing.assert_allclose(still @ still, 0.05 * np.eye(3), atol=1e-12)

@@ -145,6 +145,53 @@ def test_sample_frame_recovers_a_gaussian(local_move):
     np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.1 * np.abs(target.cov).max())
 
 
+class _StudentT:
+    """Multivariate t (ν = 8) in 6-D: its covariance ν/(ν−2) Σ is (ν+6)/(ν−2) = 2.3 times the Laplace fit's at the
+    mode, ν/(ν+6) Σ - the sampler's first whitening is too narrow, as on the hard CMU golf frames."""
+
+    dim, df = 6, 8.0
+
+    def __init__(self):
+        A = np.random.default_rng(7).standard_normal((6, 6))
+        self.mean, self.shape = np.linspace(-1, 1, 6), A @ A.T / 6 + 0.2 * np.eye(6)
+        self.cov = self.df / (self.df - 2) * self.shape
+        self._precision = np.linalg.inv(self.shape)
+
+    def logp_and_grad_batch(self, thetas):
+        d = np.atleast_2d(thetas) - self.mean
+        pd = d @ self._precision
+        q = np.sum(pd * d, axis=1)
+        return -0.5 * (self.df + self.dim) * np.log1p(q / self.df), -(self.df + self.dim) / (self.df + q)[:, None] * pd
+
+    def logp_batch(self, thetas):
+        return self.logp_and_grad_batch(thetas)[0]
+
+    def logp(self, theta):
+        return float(self.logp_batch(theta)[0])
+
+    def logp_and_grad(self, theta):
+        value, grad = self.logp_and_grad_batch(theta)
+        return float(value[0]), grad[0]
+
+
+@pytest.mark.parametrize("metric_steps", [0, 50])
+def test_sample_frame_recovers_a_target_wider_than_its_laplace_fit(metric_steps):
+    """With and without the warm-up's metric the Hamiltonian sampler recovers the t's mean and covariance;
+    with it, the coordinates the run samples in are the warm-up draws' (not the Laplace fit's), so its draws
+    there are near-standard where the Laplace whitening's are 2.3 times too wide."""
+    target = _StudentT()
+    assert check_gradient(target, target.mean + 0.4) < 1e-6
+    config = pm.McmcConfig(hmc_metric_steps=metric_steps)
+    fs = pm.sample_frame(target, target.mean + 0.3, config=config, rng=2, keep_result=True)
+    assert fs.converged
+    se = np.sqrt(np.diag(target.cov) / fs.ess)
+    assert np.all(np.abs(fs.theta.mean(0) - target.mean) < 5 * se)
+    np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.15 * np.abs(target.cov).max())
+    np.testing.assert_allclose(fs.mode, target.mean, atol=1e-4)
+    spread = np.linalg.eigvalsh(np.cov(fs.result.samples.T)).mean()
+    assert (0.6 < spread < 1.5) if metric_steps else (1.8 < spread < 2.9), spread
+
+
 def test_sample_frame_extends_a_run_short_of_min_ess():
     target = GaussianLogDensity(np.zeros(3), np.eye(3))
     config = pm.McmcConfig(n_walkers=8, min_steps=100, max_steps=100, check_every=50, min_ess=2000, ess_extension=3)
@@ -240,11 +287,18 @@ class _TwoModes:
     def logp(self, theta):
         return float(self.logp_batch(theta)[0])
 
+    def logp_and_grad_batch(self, thetas):
+        from scipy.special import logsumexp
+        t = np.atleast_2d(thetas)
+        z = (t[:, None, :] - self.means) / self.sds
+        log_terms = np.log(self.weights) - np.log(self.sds).sum(1) - 0.5 * np.sum(z * z, axis=-1)
+        value = logsumexp(log_terms, axis=1)
+        responsibility = np.exp(log_terms - value[:, None])
+        return value, -np.einsum("bk,bkn->bn", responsibility, z / self.sds)
+
     def logp_and_grad(self, theta):
-        theta = np.asarray(theta, dtype=float)
-        h = 1e-6
-        g = np.array([(self.logp(theta + h * e) - self.logp(theta - h * e)) / (2 * h) for e in np.eye(4)])
-        return self.logp(theta), g
+        value, grad = self.logp_and_grad_batch(theta)
+        return float(value[0]), grad[0]
 
 
 def test_mixture_proposal_finds_the_second_mode_and_samples_both():
@@ -252,6 +306,7 @@ def test_mixture_proposal_finds_the_second_mode_and_samples_both():
     Laplace-evidence weight, and sampling with it recovers the mode weights (0.3 / 0.7) and the major
     mode's mean."""
     target = _TwoModes()
+    assert check_gradient(target, target.means[1] + 0.3) < 1e-6
     fs = pm.sample_frame(target, target.means[0] + 0.2, config=pm.McmcConfig(n_walkers=16), rng=3)
     in_major = np.mean(fs.theta[:, 0] > 1.8)
     se = np.sqrt(0.21 / np.min(fs.ess))
@@ -414,7 +469,8 @@ def test_latent_prior_moves_ratio_and_invariance():
         pm.McmcConfig(independence_weight=0.8, latent_weight=0.3)
     with pytest.raises(InputError, match="local_move"):
         pm.McmcConfig(local_move="leapfrog")
-    for bad in ({"hmc_step_size": 0.0}, {"hmc_leapfrog": 0}, {"hmc_warmup": -1}, {"hmc_target_accept": 1.0}):
+    for bad in ({"hmc_step_size": 0.0}, {"hmc_leapfrog": 0}, {"hmc_warmup": -1}, {"hmc_target_accept": 1.0},
+                {"hmc_metric_steps": -1}, {"hmc_metric_shrinkage": 0.0}, {"hmc_metric_shrinkage": 1.5}):
         with pytest.raises(InputError, match="hmc_"):
             pm.McmcConfig(local_move="hamiltonian", **bad)
 
@@ -424,6 +480,7 @@ def test_training_latent_prior_gradient_and_exact_sampler():
     centers = np.array([[0.5, -1.0], [1.5, 0.3], [-0.8, 0.8]])
     kde = pm.TrainingLatentPrior(params, centers, 0.4)
     assert check_gradient(kde, np.random.default_rng(0).standard_normal(11)) < 1e-6
+    assert check_gradient_batch(kde, np.random.default_rng(2).standard_normal((5, 11))) < 1e-10
     # Draws of N(0, I) · kernel density against its moments by quadrature on a grid.
     draws = kde.sample(40000, np.random.default_rng(1))
     g = np.linspace(-4, 4, 401)
@@ -445,6 +502,7 @@ def test_gaussian_block_prior_gradient():
     params = ParameterLayout([("G", 6), ("y", 3), ("x", 2)])
     gp = pm.GaussianBlockPrior(params, "G", np.arange(6.0), 0.5)
     assert check_gradient(gp, np.random.default_rng(0).standard_normal(11)) < 1e-6
+    assert check_gradient_batch(gp, np.random.default_rng(2).standard_normal((5, 11))) < 1e-10
     with pytest.raises(InputError):
         pm.GaussianBlockPrior(params, "z", 0.0, 1.0)
     with pytest.raises(InputError):
@@ -508,20 +566,15 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     assert ex["samples3d"].shape == (T, 200, J, 3) and ex["samples_latent"].shape == (T, 200, 2)
     for key in ("ess", "ess_bulk", "ess_tail", "rhat", "acceptance", "autocorr_time"):
         assert ex[key].shape == (T,) and np.all(np.isfinite(ex[key]))
-    assert np.all(ex["ess"] >= 200)
-    # The τ-based ESS says >= 200 on every frame; comparing the walkers says the frames that ran to max_steps
-    # unconverged (frame 0, non-Gaussian, below; which later frames join it changes at round-off: frame 2 with
-    # the compiled image term of 2026-12-24) disagree most: the largest R̂ and the smallest bulk ESS are theirs,
-    # frame 0's bulk ESS is under 200. The converged frames agree.
-    assert not ex["converged"][0] and ex["ess_bulk"][0] < 200 <= ex["ess"][0]
-    assert not ex["converged"][np.argmax(ex["rhat"])] and not ex["converged"][np.argmin(ex["ess_bulk"])]
-    assert np.all(ex["rhat"][ex["converged"]] < 1.1)
-    # A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged (as is a run
-    # whose final τ estimate says it stopped short). Frame 0 (no dynamics) is far from Gaussian (τ ~ 200
-    # steps) and some later frames too (τ ~ 100 measured on this sequence): the run length is the τ
-    # rule's, and the result says when that rule was not met.
+    # Every frame's walkers agree (R̂, bulk ESS) and its τ-based ESS is >= 200. Frame 0 (no dynamics) is far from
+    # Gaussian: its τ (~66 steps with the default moves of 2026-12-24, ~190 with the random walk before) makes its
+    # run ~3000 steps long, and its final τ estimate can say it stopped short; frames 1-3 converge in a few
+    # hundred steps. A frame's chain stops once it is 50 τ long, or at max_steps, flagged as not converged (as
+    # is a run whose final τ estimate says it stopped short): the result says when the τ rule was not met.
+    assert np.all(ex["ess"] >= 200) and np.all(ex["ess_bulk"] >= 200) and np.all(ex["rhat"] < 1.1), \
+        (ex["ess"], ex["ess_bulk"], ex["rhat"])
     conv, steps, tau = ex["converged"], ex["n_steps"], ex["autocorr_time"]
-    assert conv.any() and np.all(steps[conv] >= 50 * tau[conv])
+    assert np.all(conv[1:]) and np.all(steps[conv] >= 50 * tau[conv]) and steps[0] > steps[1:].max()
     assert np.all((steps[~conv] == pm.McmcConfig().max_steps) | (steps[~conv] <= 50 * tau[~conv]))
     path = result.save(tmp_path / "r.npz")
     again = load_result(path)
@@ -532,27 +585,33 @@ def test_track_end_to_end(bundle, observed, tmp_path):
     assert "ess.png" in summary["files"] and "corner_latent.png" in summary["files"]
 
 
-def test_hamiltonian_local_move_mixes_a_golf_frame_the_default_does_not(cmu_dir):
+def test_default_moves_mix_a_golf_frame_the_random_walk_does_not(cmu_dir):
     """CMU golf frame 14 of benchmarks/bench_mcmc_tracking.py's sequence (the SGPLVM of 35 swing poses, the
-    paper's 7 golf keypoints, MAP history), with that benchmark's generator for the frame: the default moves
-    leave the walkers apart after their 5000 steps (R̂ above 1.1 - 1.44 with the compiled image term of 2026-12-24,
-    over 1.5 before, a change at round-off -, bulk ESS under 100, not converged: the posterior is curved far
-    from the Laplace fit), the Hamiltonian local move mixes them (R̂ < 1.1, bulk ESS >= 200), converged. On the
-    synthetic swing's frames 0 and 2 it does not do better (docs/uncertainty.md): this is one measured case."""
+    paper's 7 golf keypoints, MAP history), with that benchmark's generator for the frame: the random-walk local
+    move with the independence move (the default before 2026-12-24) leaves the walkers apart after their 5000
+    steps (R̂ above 1.1 - 1.44 with the compiled image term of 2026-12-24 -, bulk ESS under 100, not converged:
+    the posterior is curved far from the Laplace fit); the default moves (Hamiltonian, with the warm-up's
+    metric) mix them (R̂ < 1.1, bulk ESS >= 200), converged, and so does the Hamiltonian move without the
+    metric. On the synthetic swing's frames 0 and 2 the Hamiltonian move without the metric did not do better
+    (docs/uncertainty.md): this is one measured case."""
     motion = read_bvh(cmu_dir / "golf" / "cmuGolf.bvh")
     golf = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
     obs, _ = simulate(motion, PAPER_KEYPOINTS["golf"], start=82, stop=402, step=4, layout=golf.layout, rng=1)
     t = 14
     model, posterior, theta = _frame(golf, (obs, None), t=t)
+    configs = {"random_walk": pm.McmcConfig(local_move="random_walk", independence_weight=0.9, min_steps=200),
+               "hamiltonian": pm.McmcConfig(hmc_metric_steps=0), "default": pm.McmcConfig()}
     runs = {}
-    for local_move, weight in (("random_walk", 0.9), ("hamiltonian", 0.5)):
-        config = pm.McmcConfig(local_move=local_move, independence_weight=weight)
+    for name, config in configs.items():
         rng = mcmc.spawn_generators(np.random.default_rng(0), 80)[t]
-        runs[local_move] = pm.sample_frame(posterior, theta, model.prior, model.params, config, rng)
-    default, hmc = runs["random_walk"], runs["hamiltonian"]
-    assert default.rhat.max() > convergence.UNMIXED_RHAT and default.ess_bulk.min() < 100 and not default.converged, \
-        (default.rhat.max(), default.ess_bulk.min())
-    assert hmc.rhat.max() < 1.1 and hmc.ess_bulk.min() >= 200 and hmc.converged, (hmc.rhat.max(), hmc.ess_bulk.min())
+        runs[name] = pm.sample_frame(posterior, theta, model.prior, model.params, config, rng)
+    walk = runs["random_walk"]
+    assert walk.rhat.max() > convergence.UNMIXED_RHAT and walk.ess_bulk.min() < 100 and not walk.converged, \
+        (walk.rhat.max(), walk.ess_bulk.min())
+    for name in ("hamiltonian", "default"):
+        fs = runs[name]
+        assert fs.rhat.max() < 1.1 and fs.ess_bulk.min() >= 200 and fs.converged, (name, fs.rhat.max(),
+                                                                                  fs.ess_bulk.min())
 
 
 def test_n_jobs_does_not_change_the_result(bundle, observed):

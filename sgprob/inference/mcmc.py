@@ -452,6 +452,16 @@ def tune_step_size(state: EnsembleState, density: LogDensity, move: HamiltonianM
     return state
 
 
+def draw_metric(chain, shrinkage: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean (n,), factor (n, n))`` of the draws ``chain (steps, walkers, n)``: ``factor`` is the symmetric
+    square root of their covariance with its eigenvalues pulled toward 1 by ``shrinkage``,
+    ``λ' = (1 − s) λ + s``, so that ``u = mean + factor · v`` whitens coordinates already roughly standard."""
+    draws = np.asarray(chain, dtype=float).reshape(-1, np.shape(chain)[-1])
+    lam, vec = np.linalg.eigh(np.cov(draws.T))
+    lam = (1.0 - shrinkage) * np.maximum(lam, 0.0) + shrinkage
+    return draws.mean(axis=0), (vec * np.sqrt(lam)) @ vec.T
+
+
 def _make_sampler(state: EnsembleState, density: LogDensity, moves, pool) -> _Sampler:
     n = _check_density(density)
     if state.dim != n:

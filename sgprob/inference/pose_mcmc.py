@@ -15,8 +15,10 @@ default, on a Gaussian over the previous frames' states propagated from their dr
         proposal: a Student-t on u, plus a t at each further mode that importance draws point to
             (mixture_proposal); walkers started from an importance resample of its draws
         emcee run of 16 walkers: independence move from that mixture with block-evaluated proposals
-            (+ opt-in latent moves) + a Gaussian random walk, or (opt-in, local_move="hamiltonian") Hamiltonian
-            Monte Carlo on u with its step size tuned in a short warm-up; vectorize=True
+            (+ opt-in latent moves) + Hamiltonian Monte Carlo on u (or, local_move="random_walk", a Gaussian
+            random walk); vectorize=True. Warm-up: the Hamiltonian step size tuned, then 50 steps whose
+            draws re-whiten u (the Laplace fit is too narrow or off-centre on curved posteriors), then the step
+            size tuned again
         run length from the integrated autocorrelation time (mcmc.run: > 50 τ and τ stable)
         outputs: posterior mean and 5 %/95 % quantiles of every joint coordinate, τ, ESS, acceptance
 
@@ -119,10 +121,19 @@ class McmcConfig:
         from the training latents - where the chain otherwise keeps to the latent mode it starts in
         (``docs/uncertainty.md``, "Calibration").
     local_move: the move that takes the probability the independence and latent moves leave:
-        ``"random_walk"`` (a Gaussian random walk, or DEMove with ``>= 2·dim`` walkers; :func:`_moves`) or
-        ``"hamiltonian"`` (:class:`mcmc.HamiltonianMove` with ``hmc_leapfrog`` leapfrog steps, in the whitened
-        coordinates; its step size starts at ``hmc_step_size`` and is tuned to an acceptance of
-        ``hmc_target_accept`` in ``hmc_warmup`` steps of the move alone before the run, :func:`mcmc.tune_step_size`).
+        ``"hamiltonian"`` (the default since 2026-12-24: :class:`mcmc.HamiltonianMove` with ``hmc_leapfrog``
+        leapfrog steps, in the whitened coordinates; its step size starts at ``hmc_step_size`` and is tuned to
+        an acceptance of ``hmc_target_accept`` in ``hmc_warmup`` steps of the move alone before the run,
+        :func:`mcmc.tune_step_size`) or ``"random_walk"`` (a Gaussian random walk, or DEMove with ``>= 2·dim``
+        walkers, :func:`_moves`; with ``independence_weight = 0.9`` and ``min_steps = 200`` the default before).
+        On the CMU golf and walk benchmark sequences the random walk left 4-17 frames of 80-102 with R̂ > 1.1,
+        the default moves none (``docs/uncertainty.md``).
+    hmc_metric_steps, hmc_metric_shrinkage: with the Hamiltonian move, a warm-up of that many steps of all the
+        moves whose second half re-whitens the coordinates: their mean and covariance (eigenvalues pulled toward 1
+        by the shrinkage, :func:`mcmc.draw_metric`) replace the Laplace fit's, for the Hamiltonian move's metric and
+        the independence move's mixture alike; the step size is then tuned again. Where the posterior is wider or
+        off-centre from the Laplace fit (draws with covariance eigenvalues up to 10-25 in its whitening on CMU golf
+        frames) this took τ from 14-24 to 2-5 steps (``docs/uncertainty.md``). 0: off.
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that ends with fewer than ``min_ess``
@@ -144,7 +155,7 @@ class McmcConfig:
     lag: int = 0
     variance_weight: float = 1.0
     n_walkers: int = 16
-    independence_weight: float = 0.9
+    independence_weight: float = 0.5
     latent_weight: float = 0.0
     proposal_df: float = 30.0
     proposal_scale: float = 1.0
@@ -152,13 +163,15 @@ class McmcConfig:
     latent_modes: int = 0
     proposal_draws: int = 1024
     mode_separation: float = 1.0
-    local_move: str = "random_walk"
+    local_move: str = "hamiltonian"
     hmc_step_size: float = 0.3
     hmc_leapfrog: int = 14
     hmc_warmup: int = 10
     hmc_target_accept: float = 0.9
+    hmc_metric_steps: int = 50
+    hmc_metric_shrinkage: float = 0.05
     block_steps: int = 64
-    min_steps: int = 200
+    min_steps: int = 100
     max_steps: int = 5000
     min_ess: float = 0.0
     ess_extension: float = 1.0
@@ -193,6 +206,9 @@ class McmcConfig:
             raise InputError("need hmc_step_size > 0, hmc_leapfrog >= 1, hmc_warmup >= 0 and hmc_target_accept in "
                              f"(0, 1); got {self.hmc_step_size}, {self.hmc_leapfrog}, {self.hmc_warmup}, "
                              f"{self.hmc_target_accept}")
+        if int(self.hmc_metric_steps) < 0 or not 0 < self.hmc_metric_shrinkage <= 1:
+            raise InputError("need hmc_metric_steps >= 0 and hmc_metric_shrinkage in (0, 1]; got "
+                             f"{self.hmc_metric_steps}, {self.hmc_metric_shrinkage}")
         if min(self.independence_weight, self.latent_weight) < 0 or self.independence_weight + self.latent_weight > 1:
             raise InputError("independence_weight and latent_weight must be >= 0 and sum to at most 1, got "
                              f"{self.independence_weight} and {self.latent_weight}")
@@ -228,12 +244,16 @@ class GaussianBlockPrior:
     def logp(self, theta) -> float:
         return float(self.logp_batch(as_theta(theta, self.dim)[None])[0])
 
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        thetas = as_thetas(thetas, self.dim)
+        z = (thetas[:, self._sl] - self.mean) / self.sd
+        grad = np.zeros(thetas.shape)
+        grad[:, self._sl] = -z / self.sd
+        return -0.5 * np.sum(z * z, axis=1), grad
+
     def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
-        theta = as_theta(theta, self.dim)
-        z = (theta[self._sl] - self.mean) / self.sd
-        grad = np.zeros(self.dim)
-        grad[self._sl] = -z / self.sd
-        return -0.5 * float(z @ z), grad
+        value, grad = self.logp_and_grad_batch(as_theta(theta, self.dim)[None])
+        return float(value[0]), grad[0]
 
 
 class TrainingLatentPrior:
@@ -269,13 +289,17 @@ class TrainingLatentPrior:
     def logp(self, theta) -> float:
         return float(self.logp_batch(as_theta(theta, self.dim)[None])[0])
 
-    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
-        theta = as_theta(theta, self.dim)
-        log_k, d = self._log_kernels(theta[None, self._sl])
-        value = float(logsumexp(log_k[0]))
-        grad = np.zeros(self.dim)
-        grad[self._sl] = -np.exp(log_k[0] - value) @ d[0] / self.bandwidth ** 2
+    def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        thetas = as_thetas(thetas, self.dim)
+        log_k, d = self._log_kernels(thetas[:, self._sl])
+        value = logsumexp(log_k, axis=1)
+        grad = np.zeros(thetas.shape)
+        grad[:, self._sl] = -np.einsum("bn,bnq->bq", np.exp(log_k - value[:, None]), d) / self.bandwidth ** 2
         return value, grad
+
+    def logp_and_grad(self, theta) -> tuple[float, np.ndarray]:
+        value, grad = self.logp_and_grad_batch(as_theta(theta, self.dim)[None])
+        return float(value[0]), grad[0]
 
     def sample(self, n: int, rng) -> np.ndarray:
         """``(n, q)`` exact draws of ``N(x; 0, I) · Σ_i N(x; x_i, h² I)`` (normalised): each product
@@ -690,6 +714,14 @@ def latent_candidates(phi, prior, params: ParameterLayout, rng, n_draws: int = 6
     return out
 
 
+def _tune_step_sizes(state, density, moves, config: McmcConfig):
+    """The ensemble after tuning the step size of each Hamiltonian move in ``moves`` (:func:`mcmc.tune_step_size`)."""
+    for move, _ in moves:
+        if isinstance(move, mcmc.HamiltonianMove):
+            state = mcmc.tune_step_size(state, density, move, config.hmc_warmup, config.hmc_target_accept)
+    return state
+
+
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
                  config: McmcConfig | None = None, rng=None, keep_result: bool = False) -> FrameSamples:
     """Sample one frame's posterior (a LogDensity over θ) starting from ``theta_start (dim,)``.
@@ -734,20 +766,30 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
         x = params.slices["x"]
         latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
     moves = _moves(config, white, state.n_walkers, latent, components)
-    for move, _ in moves:
-        if isinstance(move, mcmc.HamiltonianMove):
-            state = mcmc.tune_step_size(state, white, move, config.hmc_warmup, config.hmc_target_accept)
+    state = _tune_step_sizes(state, white, moves, config)
+    if config.hmc_metric_steps > 0 and any(isinstance(move, mcmc.HamiltonianMove) for move, _ in moves):
+        # Warm-up: the draws of a short run re-whiten the coordinates (the metric of the Hamiltonian move
+        # and the frame of the independence move's mixture); the run that follows uses them, fixed.
+        state, chain, _ = mcmc.step(state, white, int(config.hmc_metric_steps), moves=moves)
+        center, factor = mcmc.draw_metric(chain[chain.shape[0] // 2:], config.hmc_metric_shrinkage)
+        scale = scale @ factor
+        white = Reparametrized.affine(base, white.to_theta(center), scale)
+        components = [(np.linalg.solve(factor, a - center), np.linalg.solve(factor, b), w) for a, b, w in components]
+        state = mcmc.init_at(white, np.linalg.solve(factor, (state.coords - center).T).T, rng)
+        if prior is not None:
+            latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
+        moves = _moves(config, white, state.n_walkers, latent, components)
+        state = _tune_step_sizes(state, white, moves, config)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
                       moves=moves,
                       min_ess=config.min_ess, max_extra_steps=int(config.ess_extension * config.max_steps))
 
-    def to_theta(u):
-        phi = white.to_theta(u)
+    def to_theta(phi):
         return base.to_theta(phi) if prior is not None else phi
 
-    return FrameSamples(theta=to_theta(result.samples), mode=to_theta(np.zeros((1, white.dim)))[0],
-                        final_theta=to_theta(result.state.coords), ess=result.ess, tau=result.tau,
+    return FrameSamples(theta=to_theta(white.to_theta(result.samples)), mode=to_theta(phi0[None])[0],
+                        final_theta=to_theta(white.to_theta(result.state.coords)), ess=result.ess, tau=result.tau,
                         rhat=result.rhat, ess_bulk=result.ess_bulk, ess_tail=result.ess_tail,
                         acceptance=float(np.mean(result.acceptance_fraction)), n_steps=result.n_steps,
                         converged=result.converged, runtime_s=time.perf_counter() - started,
