@@ -1,18 +1,22 @@
 """Why some golf frames need the MCMC's whole step budget (docs/uncertainty.md, "The frames that run to max_steps").
 
-The golf sequence of ``bench_mcmc_tracking.py --parts cost`` (SGPLVM, q = 2, 80 frames) is tracked by MAP,
+The golf sequence of ``bench_mcmc_tracking.py --parts cost`` (SGPLVM, q = 2, 80 frames; ``--sequence walk``: the
+102-frame walk of ``--parts walk``) is tracked by MAP,
 then the chosen frames are sampled as ``pose_mcmc.track(..., history="map")`` samples them (each frame's own
 generator, so a frame gives the same chain as in that run). Per frame: time, steps, the largest τ, the
 smallest ESS (τ-based and bulk), the largest R̂, acceptance, the independence proposal's components and the
 effective sample size of its last round of importance draws, and the shape of the posterior the chain found,
-in the Laplace-whitened coordinates u that the independence proposal is built on (a Gaussian posterior would
-have identity covariance there): the range of the eigenvalues of the draws' covariance, the distance of their
-mean from the mode, and the range of σ²(x) over the draws against σ²(x) at the mode.
+in the coordinates u the run sampled in - the Laplace whitening, re-whitened by the warm-up's draws with the
+default Hamiltonian move (``hmc_metric_steps``; 0 keeps the Laplace whitening) - where a Gaussian posterior
+the whitening fits would have identity covariance: the range of the eigenvalues of the draws' covariance, the
+distance of their mean from u = 0 (the mode; with the warm-up's metric, the warm-up draws' mean), and the range of
+σ²(x) over the draws against σ²(x) at the mode.
 
 Run::
 
     PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 8,14,48,49,51,68
     PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 14,49,51 --config '{"proposal_df": 8}'
+    PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --sequence walk --frames 91
 """
 
 from __future__ import annotations
@@ -36,11 +40,12 @@ from sgprob.inference import pose_mcmc as pm
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", default="8,14,48,49,51,68", help="comma-separated frames of the 80")
+    parser.add_argument("--frames", default="8,14,48,49,51,68", help="comma-separated frames of the sequence")
     parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields")
+    parser.add_argument("--sequence", choices=("golf", "walk"), default="golf")
     args = parser.parse_args(argv)
     frames = [int(f) for f in args.frames.split(",")]
-    bundle, obs, truth = bench_mcmc_tracking.golf(80)
+    bundle, obs, truth = bench_mcmc_tracking.golf(80) if args.sequence == "golf" else bench_mcmc_tracking.walk(102)
     config = replace(pm.McmcConfig(**json.loads(args.config)), history="map")
     state = map_backend.init(bundle, obs, config=config.map_config)
     histories, estimates = [], []

@@ -520,3 +520,5 @@ def test_draw_metric_is_the_shrunk_covariance_of_the_draws():
     # Identical draws (a chain that never moved) still give an invertible factor: the shrinkage's.
     _, still = mcmc.draw_metric(np.ones((20, 4, 3)), 0.05)
     np.testing.assert_allclose(still @ still, 0.05 * np.eye(3), atol=1e-12)
+    with pytest.raises(InputError, match="shrinkage"):
+        mcmc.draw_metric(chain, 0.0)

@@ -386,7 +386,8 @@ def test_independence_move_samples_a_gaussian(moves):
     rng = np.random.default_rng(2)
     A = rng.standard_normal((3, 3))
     target = GaussianLogDensity(np.array([0.5, -0.3, 0.2]), 0.25 * (A @ A.T / 3 + np.eye(3)))
-    config = pm.McmcConfig(independence_weight=1.0 if moves == "independence" else 0.7, latent_weight=0.0,
+    config = pm.McmcConfig(local_move="random_walk", latent_weight=0.0,
+                           independence_weight=1.0 if moves == "independence" else 0.7,
                            proposal_df=5.0, proposal_scale=2.0)
     state = mcmc.init(target, np.zeros(3), scale=0.5, n_walkers=8, rng=3)
     res = mcmc.run(state, target, min_steps=500, max_steps=20000, moves=pm._moves(config, target, 8))
@@ -522,7 +523,8 @@ def test_simulation_based_calibration(case, pca_bundle, bundle):
     likelihood, the prior and the change of variables. On the SGPLVM with the latent density restricted
     to the training latents (``latent="training"``, the regime of tracking), it is also about the
     latent moves between modes. (The SGPLVM with eq. 5's N(0, I) latent, whose draws are mostly wild
-    poses far from the training data, is miscalibrated: benchmark and docs/uncertainty.md.)
+    poses far from the training data, is miscalibrated in x with the default sampler and close to calibrated
+    with the opt-in latent mode search: benchmark and docs/uncertainty.md.)
 
     N draws: the number of covered draws of one quantity is Binomial(N, 0.9) when the sampler is
     right; the band is its central 99.8 % interval (Bonferroni over the quantities checked gives a

@@ -452,10 +452,13 @@ def tune_step_size(state: EnsembleState, density: LogDensity, move: HamiltonianM
     return state
 
 
-def draw_metric(chain, shrinkage: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+def draw_metric(chain, shrinkage: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """``(mean (n,), factor (n, n))`` of the draws ``chain (steps, walkers, n)``: ``factor`` is the symmetric
     square root of their covariance with its eigenvalues pulled toward 1 by ``shrinkage``,
-    ``λ' = (1 − s) λ + s``, so that ``u = mean + factor · v`` whitens coordinates already roughly standard."""
+    ``λ' = (1 − s) λ + s``, so that ``u = mean + factor · v`` whitens coordinates already roughly standard.
+    The shrinkage keeps ``factor`` invertible when the draws span fewer than n directions."""
+    if not 0 < shrinkage <= 1:
+        raise InputError(f"shrinkage must lie in (0, 1], got {shrinkage}")
     draws = np.asarray(chain, dtype=float).reshape(-1, np.shape(chain)[-1])
     lam, vec = np.linalg.eigh(np.cov(draws.T))
     lam = (1.0 - shrinkage) * np.maximum(lam, 0.0) + shrinkage

@@ -594,7 +594,7 @@ class FrameSamples:
     """Posterior draws of one frame and the sampler's diagnostics.
 
     theta: (S, dim) draws of θ = [G, y, x] (all retained draws, after burn-in and thinning).
-    mode: (dim,) the θ of the φ-mode the sampler was centred on.
+    mode: (dim,) the θ of the φ-mode (refined from the start point) of the Laplace fit.
     final_theta: (W, dim) the walkers' θ at the last step (near-independent draws, for rank statistics).
     ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
     in steps; rhat, ess_bulk, ess_tail: (dim,) the walkers compared with each other (``mcmc.SamplingResult``;
