@@ -714,14 +714,6 @@ def latent_candidates(phi, prior, params: ParameterLayout, rng, n_draws: int = 6
     return out
 
 
-def _tune_step_sizes(state, density, moves, config: McmcConfig):
-    """The ensemble after tuning the step size of each Hamiltonian move in ``moves`` (:func:`mcmc.tune_step_size`)."""
-    for move, _ in moves:
-        if isinstance(move, mcmc.HamiltonianMove):
-            state = mcmc.tune_step_size(state, density, move, config.hmc_warmup, config.hmc_target_accept)
-    return state
-
-
 def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | None = None,
                  config: McmcConfig | None = None, rng=None, keep_result: bool = False) -> FrameSamples:
     """Sample one frame's posterior (a LogDensity over θ) starting from ``theta_start (dim,)``.
@@ -761,12 +753,20 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     weights = np.exp(log_w - logsumexp(log_w))
     state = mcmc.init_at(white, draws[rng.choice(len(draws), size=config.n_walkers, p=weights)], rng)
 
-    latent = ()
-    if prior is not None:
-        x = params.slices["x"]
-        latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
-    moves = _moves(config, white, state.n_walkers, latent, components)
-    state = _tune_step_sizes(state, white, moves, config)
+    def tuned_moves(state, white, components):
+        """The moves on the coordinates ``white`` (with a prior, the latent moves too), and the ensemble after
+        tuning the step size of the Hamiltonian move (:func:`mcmc.tune_step_size`)."""
+        latent = ()
+        if prior is not None:
+            x = params.slices["x"]
+            latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
+        moves = _moves(config, white, state.n_walkers, latent, components)
+        for move, _ in moves:
+            if isinstance(move, mcmc.HamiltonianMove):
+                state = mcmc.tune_step_size(state, white, move, config.hmc_warmup, config.hmc_target_accept)
+        return state, moves
+
+    state, moves = tuned_moves(state, white, components)
     if config.hmc_metric_steps > 0 and any(isinstance(move, mcmc.HamiltonianMove) for move, _ in moves):
         # Warm-up: the draws of a short run re-whiten the coordinates (the metric of the Hamiltonian move
         # and the frame of the independence move's mixture); the run that follows uses them, fixed.
@@ -776,10 +776,7 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
         white = Reparametrized.affine(base, white.to_theta(center), scale)
         components = [(np.linalg.solve(factor, a - center), np.linalg.solve(factor, b), w) for a, b, w in components]
         state = mcmc.init_at(white, np.linalg.solve(factor, (state.coords - center).T).T, rng)
-        if prior is not None:
-            latent = LatentPriorMove(white, x), LatentPriorMove(white, x, base)
-        moves = _moves(config, white, state.n_walkers, latent, components)
-        state = _tune_step_sizes(state, white, moves, config)
+        state, moves = tuned_moves(state, white, components)
     result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
                       tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
                       moves=moves,
