@@ -15,7 +15,8 @@ Parts (``--parts``, comma-separated):
 - ``sbc``: simulation-based calibration on the golf prior (single frame, Gaussian root prior, no dynamics)
   with ``--draws`` (>= 200) draws: coverage of nominal 90 % intervals per quantity and pooled, and
   chi-square p-values of the rank histograms (10 bins); for each latent density of ``--latent``
-  (``isotropic``: eq. 5's N(0, I); ``training``: N(0, I) times a kernel density on the training latents).
+  (``isotropic``: eq. 5's N(0, I); ``training``: N(0, I) times a kernel density on the training latents); and
+  the draws whose latent intervals miss the truth, with their R̂ (``latent_misses``).
 
 Run (2 cores)::
 
@@ -173,6 +174,8 @@ def part_sbc(args) -> dict:
                            name: {"draws": int(sel.sum()),
                                   "coverage_90_pooled": float(cal.inside[sel].mean()) if sel.any() else None}
                            for name, sel in (("rhat<=1.1", ~unmixed(cal.rhat)), ("rhat>1.1", unmixed(cal.rhat)))},
+                       # Which draws' latent intervals miss the truth, and did their walkers agree?
+                       "latent_misses": latent_misses(cal),
                        "sampling_s_per_draw": float(cal.runtime_s.mean()),
                        "converged_fraction": float(cal.converged.mean()),
                        # Acceptance and latent coverage near / away from the training latents (σ²(x) of the truth).
@@ -182,6 +185,19 @@ def part_sbc(args) -> dict:
                                   "converged_fraction": float(cal.converged[sel].mean()) if sel.any() else None}
                            for name, sel in (("sigma2<0.01", cal.truth_variance < 0.01),
                                              ("sigma2>=0.01", cal.truth_variance >= 0.01))}}
+    return out
+
+
+def latent_misses(cal) -> dict:
+    """The draws whose 90 % interval misses the truth's latent coordinate: per coordinate, ``[draw, R̂]`` pairs,
+    and how many of them have R̂ > 1.1 (walkers in different latent modes) against the 10 % expected misses."""
+    out = {}
+    for k, name in enumerate(cal.names):
+        if not name.startswith("x["):
+            continue
+        missed = np.flatnonzero(~cal.inside[:, k])
+        out[name] = {"draws": [[int(i), round(float(cal.rhat[i]), 3)] for i in missed],
+                     "unmixed": int(np.sum(unmixed(cal.rhat[missed]))), "expected": round(0.1 * len(cal.inside), 1)}
     return out
 
 
