@@ -17,6 +17,10 @@ Parts (``--parts``, comma-separated):
   chi-square p-values of the rank histograms (10 bins); for each latent density of ``--latent``
   (``isotropic``: eq. 5's N(0, I); ``training``: N(0, I) times a kernel density on the training latents); and
   the draws whose latent intervals miss the truth, with their R̂ (``latent_misses``).
+- ``sbc_reference``: the first ``--draws`` draws of the isotropic sbc part (the same truths), with the posterior
+  of the latent computed without a sampler, by quadrature on a grid of x with a Laplace approximation of the rest
+  (``grid_marginal``): its coverage and PIT histograms, and with ``--compare`` (an sbc part's JSON) the draws
+  where it and the sampler disagree, over the draws both have. About 16 s per draw and core.
 
 Run (2 cores)::
 
@@ -25,6 +29,8 @@ Run (2 cores)::
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts walk --frames 40 --out mcmc_walk.json
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc --latent isotropic \
         --config '{"latent_weight": 0.1, "independence_weight": 0.8}'      # with the latent moves
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc_reference --draws 200 --jobs 2 \
+        --compare mcmc_sbc.json --out mcmc_sbc_reference.json
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -44,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sgprob.inference import mcmc
 from sgprob.inference import pose_mcmc as pm
 from sgprob.inference.convergence import unmixed
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
@@ -152,15 +159,22 @@ def part_walk(args) -> dict:
                                truth) for history in ("gaussian", "map")}
 
 
-def part_sbc(args) -> dict:
+SBC_JOINTS = ["Head_end", "LeftHand", "RightFoot"]
+
+
+def sbc_prior():
+    """The golf SGPLVM (q = 2) whose own model the sbc parts draw from."""
     motion = read_bvh(data_dir() / "golf" / "cmuGolf.bvh")
-    bundle = train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
+    return train_prior(motion, 80, 400, 35, kind="sgplvm", latent_dim=2, rng=0)
+
+
+def part_sbc(args) -> dict:
+    bundle = sbc_prior()
     out = {}
     for latent in args.latent.split(","):
         started = time.perf_counter()
-        cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0,
-                           joints=["Head_end", "LeftHand", "RightFoot"], n_jobs=args.jobs, latent=latent,
-                           config=args.mcmc)
+        cal = pm.calibrate(bundle, PAPER_KEYPOINTS["golf"], args.draws, rng=0, joints=SBC_JOINTS,
+                           n_jobs=args.jobs, latent=latent, config=args.mcmc)
         p = cal.rank_pvalues(bins=10)
         out[latent] = {"draws": args.draws, "wall_s": time.perf_counter() - started,
                        "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
@@ -201,7 +215,141 @@ def latent_misses(cal) -> dict:
     return out
 
 
-PARTS = {"cost": part_cost, "jobs": part_jobs, "walk": part_walk, "sbc": part_sbc}
+def part_sbc_reference(args) -> dict:
+    """The latent's posterior of the isotropic sbc draws without a sampler (:func:`grid_marginal`), its
+    coverage, and the draws where it and the sampler's intervals disagree (``--compare``: an sbc part's JSON)."""
+    setup = pm.calibration_setup(sbc_prior(), PAPER_KEYPOINTS["golf"], joints=SBC_JOINTS,
+                                 latent="isotropic")
+    started = time.perf_counter()
+    # The seed of part_sbc's calibrate(..., rng=0): draw i here is its draw i.
+    rows = [{"draw": i, **row} for i, row in enumerate(
+        mcmc.map_frames(_reference_draw, [setup] * args.draws, n_jobs=args.jobs, seed=np.random.default_rng(0)))]
+    inside = np.array([r["inside"] for r in rows])
+    out = {"draws": args.draws, "wall_s": time.perf_counter() - started,
+           "coverage_90": dict(zip(("x[0]", "x[1]"), inside.mean(axis=0).round(3).tolist())),
+           # The truth's quantile under the posterior (PIT) is uniform when the posterior is calibrated.
+           "pit_histogram": {f"x[{k}]": uniformity([r["pit"][k] for r in rows]) for k in range(2)},
+           "truth_variance_rank_histogram": uniformity([r["variance_rank"] for r in rows]),
+           "unconverged_grid_points": int(sum(r["unconverged"] for r in rows)), "per_draw": rows}
+    if args.compare:
+        sampler = json.loads(Path(args.compare).read_text())["sbc"]["isotropic"]
+        n = min(args.draws, sampler["draws"])
+        out["compared"] = {"draws": n, "reference_coverage_90": inside[:n].mean(axis=0).round(3).tolist(),
+                           "sampler_coverage_90": [sampler["coverage_90"][f"x[{k}]"] for k in range(2)]}
+        for k in range(2):
+            misses = {d: rhat for d, rhat in sampler["latent_misses"][f"x[{k}]"]["draws"] if d < n}
+            out["compared"][f"x[{k}]"] = {
+                "sampler_misses_reference_covers": [[d, r] for d, r in misses.items() if inside[d, k]],
+                "reference_misses_sampler_covers": [int(d) for d in np.flatnonzero(~inside[:n, k]) if d not in misses],
+                "both_miss": [int(d) for d in np.flatnonzero(~inside[:n, k]) if d in misses]}
+    return out
+
+
+def uniformity(values, bins: int = 10) -> dict:
+    """Histogram of values in [0, 1] over ``bins`` equal bins and its chi-square p-value against the uniform."""
+    from scipy.stats import chisquare
+
+    counts = np.histogram(values, bins=bins, range=(0, 1))[0]
+    return {"counts": counts.tolist(), "chi2_p": round(float(chisquare(counts).pvalue), 4)}
+
+
+def _reference_draw(setup, rng) -> dict:
+    truth, posterior = pm.calibration_problem(setup, rng)
+    started = time.perf_counter()
+    return {**grid_marginal(posterior, setup, truth), "wall_s": round(time.perf_counter() - started, 1)}
+
+
+def grid_marginal(posterior, setup, truth, coarse: int = 15, fine: int = 31, span: float = 3.5,
+                  nats: float = 12.0) -> dict:
+    """The posterior of a 2-D latent by quadrature on a grid, no sampler: at every grid x, the maximum of the
+    φ-posterior (:func:`pose_mcmc.delta_density`) over the rest, (G, δ), plus the Laplace log-determinant of
+    that block, ``log p(x | obs) ≈ max log p(G, δ, x | obs) − ½ ln det(−H)``. A coarse grid over
+    [−span, span]² finds where the mass is (within ``nats`` of the best point); a fine grid over that box, its
+    maxima started from the nearest coarse point's, gives the marginal. Returns the truth's quantile (PIT) per
+    coordinate, the 5-95 % interval and whether it covers the truth, the mass where σ²(x) is below the truth's,
+    and how many fine points did not converge (gradient > 1e-3)."""
+    prior, params = setup.prior, setup.params
+    base = pm.delta_density(posterior, prior, params)
+    xs = params.slices["x"]
+    rest = np.ones(base.dim, bool)
+    rest[xs] = False
+    z_prior = np.zeros(rest.sum())
+    z_prior[:6] = setup.root                        # the root prior's centre and δ = 0: the pose f(x)
+    axis = np.linspace(-span, span, coarse)
+    X_coarse = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    Z_coarse, log_mass, _ = _conditional_laplace(base, rest, xs, X_coarse, np.tile(z_prior, (len(X_coarse), 1)))
+    keep = (log_mass > np.nanmax(log_mass) - nats).reshape(coarse, coarse)
+    ia, ib = np.nonzero(keep)
+    step = axis[1] - axis[0]
+    grids = [np.linspace(axis[idx.min()] - step, axis[idx.max()] + step, fine) for idx in (ia, ib)]
+    X = np.stack(np.meshgrid(*grids, indexing="ij"), -1).reshape(-1, 2)
+    nearest = np.argmin(((X[:, None, :] - X_coarse[None]) ** 2).sum(-1), axis=1)
+    _, log_mass, grad_max = _conditional_laplace(base, rest, xs, X, Z_coarse[nearest])
+    w = np.exp(log_mass - np.nanmax(log_mass))
+    w[~np.isfinite(w)] = 0.0
+    w = (w / w.sum()).reshape(fine, fine)
+    x_true = truth[xs]
+    out = {"x_true": x_true.round(3).tolist(), "pit": [], "interval": [], "inside": []}
+    for k, grid in enumerate(grids):
+        d = grid[1] - grid[0]
+        edges = np.concatenate([[grid[0] - d / 2], grid + d / 2])     # each point the centre of its cell
+        cdf = np.concatenate([[0.0], np.cumsum(w.sum(axis=1 - k))])
+        lo, hi = np.interp([0.05, 0.95], cdf, edges)
+        out["pit"].append(round(float(np.interp(x_true[k], edges, cdf)), 4))
+        out["interval"].append([round(float(lo), 3), round(float(hi), 3)])
+        out["inside"].append(bool(lo <= x_true[k] <= hi))
+    variance = prior.predict(X)[1].reshape(fine, fine)
+    out["variance_rank"] = round(float(w[variance < prior.predict(x_true)[1]].sum()), 4)
+    out["unconverged"] = int(np.sum(grad_max > 1e-3))
+    return out
+
+
+def _conditional_laplace(base, rest, xs, X, Z, iterations: int = 40, h: float = 1e-5):
+    """For every row of the latents ``X (B, 2)``: damped Newton from ``Z (B, n)`` on the φ-posterior over the
+    other coordinates, all rows at once, each row stopping when its gradient is below 1e-6 (Hessians by central
+    differences of the batched gradient). Returns the maxima ``Z``, ``max − ½ ln det(−H)`` and the final
+    gradient norms (max abs)."""
+    B, n = Z.shape
+    Z = Z.copy()
+
+    def value_grad(rows_x, rows_z):
+        phi = np.empty((len(rows_z), base.dim))
+        phi[:, rest], phi[:, xs] = rows_z, rows_x
+        value, grad = [], []
+        for a in range(0, len(phi), 20000):
+            v, g = base.logp_and_grad_batch(phi[a:a + 20000])
+            value.append(v)
+            grad.append(g[:, rest])
+        return np.concatenate(value), np.concatenate(grad)
+
+    def precision(rows_x, rows_z):
+        eye = np.eye(n) * h
+        rx = np.repeat(rows_x, n, axis=0)
+        plus = value_grad(rx, (rows_z[:, None, :] + eye).reshape(-1, n))[1].reshape(-1, n, n)
+        minus = value_grad(rx, (rows_z[:, None, :] - eye).reshape(-1, n))[1].reshape(-1, n, n)
+        H = (plus - minus) / (2 * h)
+        return -0.5 * (H + np.swapaxes(H, 1, 2))
+
+    value, grad = value_grad(X, Z)
+    damping = np.full(B, 1e-3)
+    for _ in range(iterations):
+        active = np.flatnonzero(np.abs(grad).max(axis=1) > 1e-6)
+        if not len(active):
+            break
+        lam, vec = np.linalg.eigh(precision(X[active], Z[active]))
+        lam = np.maximum(lam, 0) + damping[active, None] * np.maximum(1.0, np.abs(lam).max(axis=1, keepdims=True))
+        step = np.einsum("bij,bj->bi", vec, np.einsum("bji,bj->bi", vec, grad[active]) / lam)
+        v_new, g_new = value_grad(X[active], Z[active] + step)
+        better = np.isfinite(v_new) & (v_new >= value[active] - 1e-10)
+        take = active[better]
+        Z[take], value[take], grad[take] = Z[take] + step[better], v_new[better], g_new[better]
+        damping[active] = np.where(better, np.maximum(damping[active] / 10, 1e-12), damping[active] * 10)
+    sign, logdet = np.linalg.slogdet(precision(X, Z))
+    return Z, np.where(sign > 0, value - 0.5 * logdet, np.nan), np.abs(grad).max(axis=1)
+
+
+PARTS = {"cost": part_cost, "jobs": part_jobs, "walk": part_walk, "sbc": part_sbc,
+         "sbc_reference": part_sbc_reference}
 
 
 def main() -> None:
@@ -214,6 +362,8 @@ def main() -> None:
                         help="latent densities of the sbc part (pose_mcmc.calibrate's latent)")
     parser.add_argument("--out", default="bench_mcmc_tracking.json")
     parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields (every part)")
+    parser.add_argument("--compare", help="sbc_reference: the JSON of an isotropic sbc part run (its first draws are "
+                                          "compared)")
     args = parser.parse_args()
     args.mcmc = backend_config("mcmc", args.config)
     report = {"config": json.loads(args.config)}

@@ -554,6 +554,35 @@ def test_simulation_based_calibration(case, pca_bundle, bundle):
     assert cal.ess_bulk.shape == cal.rhat.shape == (n,) and np.median(cal.ess_bulk) > 200
 
 
+@pytest.mark.parametrize("latent", ["isotropic", "training"])
+def test_calibration_problem_draws_from_its_own_posterior(bundle, latent, monkeypatch):
+    """Without a sampler: the truths of ``calibration_problem`` come from the model its posterior is, by the
+    score and information identities at the truth, ``E[∇ log p] = 0`` and ``E[(∂_i log p)² + ∂²_i log p] = 0``
+    over draws (the second catches a wrong noise scale, which the first does not). A pose noise 1.5x too wide in
+    the generator fails the same criterion."""
+    setup = pm.calibration_setup(bundle, KEYPOINTS, latent=latent)
+
+    def identities(n_draws=300, h=1e-5):
+        rng = np.random.default_rng(5)
+        score, info = [], []
+        for _ in range(n_draws):
+            truth, posterior = pm.calibration_problem(setup, rng)
+            dim = truth.size
+            _, grad = posterior.logp_and_grad_batch(np.vstack([truth, truth + h * np.eye(dim), truth - h * np.eye(dim)]))
+            score.append(grad[0])
+            terms = grad[0] ** 2 + (grad[1:dim + 1].diagonal() - grad[dim + 1:].diagonal()) / (2 * h)
+            info.append(np.append(terms, terms.sum()))        # per coordinate, and their sum (the trace)
+        z = [np.mean(a, axis=0) / (np.std(a, axis=0) / np.sqrt(n_draws)) for a in (np.array(score), np.array(info))]
+        # 2 dim + 1 statistics, each ~N(0, 1) when the identities hold: 4.5 sd is a false alarm rate < 1e-3 for all.
+        return max(np.abs(z[0]).max(), np.abs(z[1]).max())
+
+    assert identities() < 4.5
+    sample_pose = type(setup.prior).sample_pose
+    monkeypatch.setattr(type(setup.prior), "sample_pose",
+                        lambda self, x, rng=None: self.predict(x)[0] + 1.5 * (sample_pose(self, x, rng) - self.predict(x)[0]))
+    assert identities() > 4.5
+
+
 def test_track_end_to_end(bundle, observed, tmp_path):
     from sgprob.diagnostics import diagnose
     from sgprob.results import evaluate, load_result

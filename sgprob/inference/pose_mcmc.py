@@ -72,6 +72,7 @@ from sgprob.logdensity import (
 
 __all__ = [
     "CalibrationResult",
+    "CalibrationSetup",
     "FrameSamples",
     "GaussianBlockPrior",
     "LatentPriorMove",
@@ -79,7 +80,9 @@ __all__ = [
     "StudentIndependenceMove",
     "TrainingLatentPrior",
     "calibrate",
+    "calibration_problem",
     "calibration_quantities",
+    "calibration_setup",
     "delta_density",
     "laplace",
     "mixture_proposal",
@@ -1059,23 +1062,66 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
               n_jobs: int = 1, latent: str = "isotropic") -> CalibrationResult:
     """Simulation-based calibration of the single-frame posterior (no dynamics) on the pose model itself.
 
+    Each draw is a :func:`calibration_problem` of the :func:`calibration_setup` of these arguments (its
+    docstring says what is drawn and what posterior is sampled). The sampler starts from the training pose
+    (root at ``root``) with the highest posterior value, as the MAP tracker's first frame does, then
+    :func:`sample_frame` refines the mode and samples. Ranks use L retained draws evenly spaced over the chain
+    (near-independent). Draws are spread over ``n_jobs`` processes; draw i uses the i-th Generator of
+    ``mcmc.spawn_generators(np.random.default_rng(rng), n_draws)``, so a reference computation can rebuild the
+    same problems.
+    """
+    setup = calibration_setup(bundle, keypoints, camera=camera, root=root, root_sd=root_sd, sigma_px=sigma_px,
+                              joints=joints, L=L, config=config, latent=latent)
+    out = mcmc.map_frames(_calibration_draw, [setup] * int(n_draws), n_jobs=n_jobs, seed=np.random.default_rng(rng))
+    params = setup.params
+    names = calibration_quantities(setup.skeleton, setup.layout, params,
+                                   params.pack(G=setup.root, y=setup.train_y[0], x=setup.train_x[0]), setup.joints)[0]
+    column = {key: np.array([o[key] for o in out]) for key in out[0]} if out else {}
+    return CalibrationResult(names, column.get("ranks"), column.get("inside"),
+                             min(int(L), int(column["n_ranked"].min())) if out else int(L), column.get("ess"),
+                             column.get("runtime_s"), column.get("acceptance"), column.get("converged"),
+                             column.get("truth_variance"), column.get("ess_bulk"), column.get("rhat"))
+
+
+@dataclass
+class CalibrationSetup:
+    """What every draw of :func:`calibrate` shares (built by :func:`calibration_setup`; picklable)."""
+
+    prior: object
+    skeleton: object
+    layout: object
+    camera: object
+    kidx: np.ndarray
+    params: ParameterLayout
+    root: np.ndarray
+    sd_G: np.ndarray
+    sigma_px: float
+    train_y: np.ndarray
+    train_x: np.ndarray
+    joints: list
+    L: int
+    config: McmcConfig
+    latent_prior: TrainingLatentPrior | None
+
+
+def calibration_setup(bundle, keypoints, camera=None, root=None, root_sd=(0.05, 0.05), sigma_px: float = 3.0,
+                      joints=None, L: int = 99, config: McmcConfig | None = None,
+                      latent: str = "isotropic") -> CalibrationSetup:
+    """The generating model of :func:`calibrate`'s draws, which is also the posterior they sample.
+
     Each draw: ``x`` from the latent density the posterior uses - ``latent = "isotropic"``: ``N(0, I)``,
     eq. 5's own (not ``prior.sample_latent``, a kernel estimate over the training latents);
     ``"training"``: ``N(0, I)`` times that kernel estimate (:class:`TrainingLatentPrior`, which the
     posterior then includes), the model where the training poses are - ``y ~ prior.sample_pose(x)``,
     ``G ~ N(root, diag(root_sd²))`` (``root_sd = (metres, radians)``), keypoints projected with
-    ``camera`` plus N(0, sigma_px²) pixel noise. The posterior sampled is exactly the generating model:
+    ``camera`` plus N(0, sigma_px²) pixel noise. The posterior is exactly the generating model:
     reprojection likelihood (sigma_px) + PosePrior (variance_weight 1) + the Gaussian root prior.
-    The sampler starts from the training pose (root at ``root``) with the highest posterior value, as the
-    MAP tracker's first frame does, then :func:`sample_frame` refines the mode and samples. Ranks use L
-    retained draws evenly spaced over the chain (near-independent). Draws are spread over ``n_jobs`` processes.
 
     ``camera`` default: the 'face' preset on the training motion; ``root`` default: the first training
-    root; ``joints`` default: the keypoints.
+    root; ``joints`` (the 3D joints whose coordinates are checked) default: the keypoints.
     """
     from sgprob.camera import Camera
 
-    rng = np.random.default_rng(rng)
     config = config or McmcConfig()
     prior, skeleton, layout = bundle.prior, bundle.skeleton, bundle.layout
     train_y = np.asarray(bundle.training_poses, dtype=float)
@@ -1099,62 +1145,40 @@ def calibrate(bundle, keypoints, n_draws: int, rng=None, camera=None, root=None,
     if latent not in ("isotropic", "training"):
         raise InputError(f"latent must be 'isotropic' or 'training', got {latent!r}")
     latent_prior = TrainingLatentPrior(params, prior.X, prior.latent_bandwidth()) if latent == "training" else None
-    job = _CalibrationJob(prior, skeleton, layout, camera, kidx, params, root, sd_G, sigma_px, train_y, train_x,
-                          joints, int(L), config, latent_prior)
-    out = mcmc.map_frames(_calibration_draw, [job] * int(n_draws), n_jobs=n_jobs, seed=rng)
-    names = calibration_quantities(skeleton, layout, params, params.pack(G=root, y=train_y[0], x=train_x[0]),
-                                   joints)[0]
-    column = {key: np.array([o[key] for o in out]) for key in out[0]} if out else {}
-    return CalibrationResult(names, column.get("ranks"), column.get("inside"),
-                             min(int(L), int(column["n_ranked"].min())) if out else int(L), column.get("ess"),
-                             column.get("runtime_s"), column.get("acceptance"), column.get("converged"),
-                             column.get("truth_variance"), column.get("ess_bulk"), column.get("rhat"))
+    return CalibrationSetup(prior, skeleton, layout, camera, kidx, params, root, sd_G, sigma_px, train_y, train_x,
+                            joints, int(L), config, latent_prior)
 
 
-@dataclass
-class _CalibrationJob:
-    prior: object
-    skeleton: object
-    layout: object
-    camera: object
-    kidx: np.ndarray
-    params: ParameterLayout
-    root: np.ndarray
-    sd_G: np.ndarray
-    sigma_px: float
-    train_y: np.ndarray
-    train_x: np.ndarray
-    joints: list
-    L: int
-    config: McmcConfig
-    latent_prior: TrainingLatentPrior | None
+def calibration_problem(setup: CalibrationSetup, rng: np.random.Generator) -> tuple[np.ndarray, FramePosterior]:
+    """One draw of :func:`calibration_setup`'s model: the truth θ ``(dim,)`` and the posterior of its keypoints."""
+    prior, params, skeleton, layout = setup.prior, setup.params, setup.skeleton, setup.layout
+    x = rng.standard_normal(prior.latent_dim) if setup.latent_prior is None else setup.latent_prior.sample(1, rng)[0]
+    y = prior.sample_pose(x, rng)
+    G = setup.root + setup.sd_G * rng.standard_normal(6)
+    uv = setup.camera.project(skeleton.forward(layout.join(G[None], y[None]))[0, setup.kidx]) \
+        + setup.sigma_px * rng.standard_normal((len(setup.kidx), 2))
+    lik = ReprojectionLikelihood(skeleton, layout, setup.camera, setup.kidx, uv, np.ones(len(setup.kidx)),
+                                 sigma=setup.sigma_px, params=params)
+    posterior = FramePosterior([lik, PosePrior(prior, params, 1.0), GaussianBlockPrior(params, "G", setup.root, setup.sd_G)]
+                               + ([setup.latent_prior] if setup.latent_prior is not None else []))
+    return params.pack(G=G, y=y, x=x), posterior
 
 
-def _calibration_draw(job: _CalibrationJob, rng: np.random.Generator):
+def _calibration_draw(setup: CalibrationSetup, rng: np.random.Generator):
     """One draw of :func:`calibrate`: a dict of the :class:`CalibrationResult` columns (and ``n_ranked``)."""
-    prior, params, skeleton, layout = job.prior, job.params, job.skeleton, job.layout
+    prior, params, skeleton, layout = setup.prior, setup.params, setup.skeleton, setup.layout
     with single_blas_thread():
-        x = rng.standard_normal(prior.latent_dim) if job.latent_prior is None else job.latent_prior.sample(1, rng)[0]
-        y = prior.sample_pose(x, rng)
-        G = job.root + job.sd_G * rng.standard_normal(6)
-        truth = params.pack(G=G, y=y, x=x)
-        ch = layout.join(G[None], y[None])
-        uv = job.camera.project(skeleton.forward(ch)[0, job.kidx]) + job.sigma_px * rng.standard_normal(
-            (len(job.kidx), 2))
-        lik = ReprojectionLikelihood(skeleton, layout, job.camera, job.kidx, uv, np.ones(len(job.kidx)),
-                                     sigma=job.sigma_px, params=params)
-        posterior = FramePosterior([lik, PosePrior(prior, params, 1.0),
-                                    GaussianBlockPrior(params, "G", job.root, job.sd_G)]
-                                   + ([job.latent_prior] if job.latent_prior is not None else []))
-        starts = params.pack(G=np.broadcast_to(job.root, (len(job.train_y), 6)), y=job.train_y, x=job.train_x)
+        truth, posterior = calibration_problem(setup, rng)
+        x = truth[params.slices["x"]]
+        starts = params.pack(G=np.broadcast_to(setup.root, (len(setup.train_y), 6)), y=setup.train_y, x=setup.train_x)
         start = starts[int(np.argmax(np.nan_to_num(posterior.logp_batch(starts), nan=-np.inf)))]
-        fs = sample_frame(posterior, start, prior, params, job.config, rng)
+        fs = sample_frame(posterior, start, prior, params, setup.config, rng)
         # Rank draws: L retained draws evenly spaced over the walker-major chain, i.e. ~L/W per walker,
         # many τ apart (each walker keeps ~100 draws thinned by τ/2): near-independent, and L can exceed
         # the number of walkers, which a rank histogram of 10 bins needs.
-        pick = np.linspace(0, len(fs.theta) - 1, min(job.L, len(fs.theta))).round().astype(np.intp)
-        _, qt = calibration_quantities(skeleton, layout, params, truth[None], job.joints)
-        _, qs = calibration_quantities(skeleton, layout, params, fs.theta, job.joints)
+        pick = np.linspace(0, len(fs.theta) - 1, min(setup.L, len(fs.theta))).round().astype(np.intp)
+        _, qt = calibration_quantities(skeleton, layout, params, truth[None], setup.joints)
+        _, qs = calibration_quantities(skeleton, layout, params, fs.theta, setup.joints)
         lo, hi = np.quantile(qs, [0.05, 0.95], axis=0)
         return {"ranks": np.sum(qs[pick] < qt, axis=0), "inside": (qt[0] >= lo) & (qt[0] <= hi),
                 "ess": float(np.min(fs.ess)), "runtime_s": fs.runtime_s, "acceptance": fs.acceptance,
