@@ -273,8 +273,8 @@ def grid_marginal(posterior, setup, truth, coarse: int = 15, fine: int = 31, spa
     xs = params.slices["x"]
     rest = np.ones(base.dim, bool)
     rest[xs] = False
-    z_prior = np.zeros(rest.sum())
-    z_prior[:6] = setup.root                        # the root prior's centre and δ = 0: the pose f(x)
+    # The start of the coarse grid's searches: the root prior's centre and δ = 0, the pose f(x).
+    z_prior = params.pack(G=setup.root, y=np.zeros(prior.pose_dim), x=np.zeros(prior.latent_dim))[rest]
     axis = np.linspace(-span, span, coarse)
     X_coarse = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
     Z_coarse, log_mass, _ = _conditional_laplace(base, rest, xs, X_coarse, np.tile(z_prior, (len(X_coarse), 1)))
