@@ -20,7 +20,8 @@ Parts (``--parts``, comma-separated):
 - ``sbc_reference``: the first ``--draws`` draws of the isotropic sbc part (the same truths), with the posterior
   of the latent computed without a sampler, by quadrature on a grid of x with a Laplace approximation of the rest
   (``grid_marginal``): its coverage and PIT histograms, and with ``--compare`` (an sbc part's JSON) the draws
-  where it and the sampler disagree, over the draws both have. About 16 s per draw and core.
+  where it and the sampler disagree, over the draws both have. About 16 s per draw and core; ``--reference`` (the
+  JSON of an earlier run) reuses its per-draw rows instead.
 
 Run (2 cores)::
 
@@ -31,6 +32,8 @@ Run (2 cores)::
         --config '{"latent_weight": 0.1, "independence_weight": 0.8}'      # with the latent moves
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc_reference --draws 200 --jobs 2 \
         --compare mcmc_sbc.json --out mcmc_sbc_reference.json
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc_reference --draws 200 \
+        --reference mcmc_sbc_reference.json --compare another_sbc.json --out compared.json
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -180,7 +183,9 @@ def part_sbc(args) -> dict:
                        "coverage_90": dict(zip(cal.names, cal.coverage().round(3).tolist())),
                        "coverage_90_pooled": float(cal.inside.mean()),
                        "rank_chi2_p": dict(zip(cal.names, p.round(4).tolist())),
-                       "min_rank_p": float(p.min()), "ess_min": float(cal.ess.min()),
+                       # τ (so the τ-based ESS) is undefined (NaN) on a draw where some walker never moved.
+                       "min_rank_p": float(p.min()), "ess_min": float(np.nanmin(cal.ess)),
+                       "ess_undefined_draws": int(np.isnan(cal.ess).sum()),
                        "ess_bulk_min": float(np.nanmin(cal.ess_bulk)), "rhat_max": float(np.nanmax(cal.rhat)),
                        # Does poor mixing show in the calibration? Pooled coverage of the draws whose walkers
                        # agree (R̂ <= 1.1) and of the others.
@@ -218,12 +223,18 @@ def latent_misses(cal) -> dict:
 def part_sbc_reference(args) -> dict:
     """The latent's posterior of the isotropic sbc draws without a sampler (:func:`grid_marginal`), its
     coverage, and the draws where it and the sampler's intervals disagree (``--compare``: an sbc part's JSON)."""
-    setup = pm.calibration_setup(sbc_prior(), PAPER_KEYPOINTS["golf"], joints=SBC_JOINTS,
-                                 latent="isotropic")
     started = time.perf_counter()
-    # The seed of part_sbc's calibrate(..., rng=0): draw i here is its draw i.
-    rows = [{"draw": i, **row} for i, row in enumerate(
-        mcmc.map_frames(_reference_draw, [setup] * args.draws, n_jobs=args.jobs, seed=np.random.default_rng(0)))]
+    if args.reference:
+        # The per-draw rows of an earlier run of this part: compare another sampler run without recomputing them.
+        rows = json.loads(Path(args.reference).read_text())["sbc_reference"]["per_draw"][:args.draws]
+        if len(rows) < args.draws:
+            raise SystemExit(f"{args.reference} has {len(rows)} draws, fewer than --draws {args.draws}")
+    else:
+        setup = pm.calibration_setup(sbc_prior(), PAPER_KEYPOINTS["golf"], joints=SBC_JOINTS,
+                                     latent="isotropic")
+        # The seed of part_sbc's calibrate(..., rng=0): draw i here is its draw i.
+        rows = [{"draw": i, **row} for i, row in enumerate(
+            mcmc.map_frames(_reference_draw, [setup] * args.draws, n_jobs=args.jobs, seed=np.random.default_rng(0)))]
     inside = np.array([r["inside"] for r in rows])
     out = {"draws": args.draws, "wall_s": time.perf_counter() - started,
            "coverage_90": dict(zip(("x[0]", "x[1]"), inside.mean(axis=0).round(3).tolist())),
@@ -364,6 +375,8 @@ def main() -> None:
     parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields (every part)")
     parser.add_argument("--compare", help="sbc_reference: the JSON of an isotropic sbc part run (its first draws are "
                                           "compared)")
+    parser.add_argument("--reference", help="sbc_reference: take the per-draw rows from this JSON of an earlier "
+                                            "sbc_reference run instead of computing them")
     args = parser.parse_args()
     args.mcmc = backend_config("mcmc", args.config)
     report = {"config": json.loads(args.config)}
