@@ -28,7 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprob.mocap import Motion, PoseLayout, read_amc, read_asf, read_bvh, read_gpmat_mat
+from sgprob.mocap import (
+    Motion,
+    PoseLayout,
+    read_amc,
+    read_asf,
+    read_bvh,
+    read_gpmat_mat,
+)
 from sgprob.models import PPCA, SGPLVM
 
 DATA = Path(os.environ.get("SGPROB_DATA_DIR", "/work/shared/data/cmu"))
@@ -191,20 +198,20 @@ def main(argv=None):
     d2r = np.deg2rad
     variants = [
         ("default", {}),
-        ("naive: all poses jointly, no floors, no dedup", dict(
-            min_separation=0.0, scale_floor=0.0, noise_floor=0.0)),
-        ("IVM schedule (4 outer iterations)", dict(schedule="ivm")),
-        ("W learned freely (scale_floor=0)", dict(scale_floor=0.0)),
-        ("scale_floor 2 deg", dict(scale_floor=d2r(2.0))),
-        ("noise_floor 1e-2", dict(noise_floor=1e-2)),
-        ("no noise floor", dict(noise_floor=0.0)),
-        ("naive, run to convergence (maxiter 5000)", dict(
-            min_separation=0.0, scale_floor=0.0, noise_floor=0.0, maxiter=5000)),
-        ("default, maxiter 3000", dict(maxiter=3000)),
-        ("dedup: drop poses within 1 deg RMS", dict(min_separation=d2r(1.0))),
-        ("M = 12", dict(active_set=12)),
-        ("M = 24", dict(active_set=24)),
-        ("M = N", dict(active_set=-1)),
+        ("naive: all poses jointly, no floors, no dedup", {
+            "min_separation": 0.0, "scale_floor": 0.0, "noise_floor": 0.0}),
+        ("IVM schedule (4 outer iterations)", {"schedule": "ivm"}),
+        ("W learned freely (scale_floor=0)", {"scale_floor": 0.0}),
+        ("scale_floor 2 deg", {"scale_floor": d2r(2.0)}),
+        ("noise_floor 1e-2", {"noise_floor": 1e-2}),
+        ("no noise floor", {"noise_floor": 0.0}),
+        ("naive, run to convergence (maxiter 5000)", {
+            "min_separation": 0.0, "scale_floor": 0.0, "noise_floor": 0.0, "maxiter": 5000}),
+        ("default, maxiter 3000", {"maxiter": 3000}),
+        ("dedup: drop poses within 1 deg RMS", {"min_separation": d2r(1.0)}),
+        ("M = 12", {"active_set": 12}),
+        ("M = 24", {"active_set": 24}),
+        ("M = N", {"active_set": -1}),
     ]
     abl = []
     for label, kw in variants:

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_prior import golf_data, walk_data  # noqa: E402
+from bench_prior import golf_data, walk_data
 
-from sgprob.models import SGPLVM  # noqa: E402
+from sgprob.models import SGPLVM
 
 GPY_SCRIPT = r"""
 import json, sys, time, warnings
