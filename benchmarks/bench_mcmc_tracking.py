@@ -236,7 +236,7 @@ def part_sbc_reference(args) -> dict:
         rows = [{"draw": i, **row} for i, row in enumerate(
             mcmc.map_frames(_reference_draw, [setup] * args.draws, n_jobs=args.jobs, seed=np.random.default_rng(0)))]
     inside = np.array([r["inside"] for r in rows])
-    out = {"draws": args.draws, "wall_s": time.perf_counter() - started,
+    out = {"draws": args.draws, "wall_s": time.perf_counter() - started, "rows_from": args.reference,
            "coverage_90": dict(zip(("x[0]", "x[1]"), inside.mean(axis=0).round(3).tolist())),
            # The truth's quantile under the posterior (PIT) is uniform when the posterior is calibrated.
            "pit_histogram": {f"x[{k}]": uniformity([r["pit"][k] for r in rows]) for k in range(2)},
