@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import FormatError, InputError
 
-__all__ = ["Camera", "DEFAULT_HIP_NAMES"]
+__all__ = ["DEFAULT_HIP_NAMES", "Camera"]
 
 #: (left, right) hip joint names tried, in order, when ``Camera.preset`` is given a skeleton but no hips.
 DEFAULT_HIP_NAMES: tuple[tuple[str, str], ...] = (

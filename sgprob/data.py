@@ -35,13 +35,13 @@ from .resources_path import resource_path
 __all__ = [
     "CMU_BASE_URL",
     "MANIFEST_FORMAT",
+    "cache_dir",
     "find_trial",
-    "load_trial",
-    "trial_relpath",
     "load_manifest",
+    "load_trial",
     "make_manifest",
     "sha256_file",
-    "cache_dir",
+    "trial_relpath",
 ]
 
 CMU_BASE_URL = "http://mocap.cs.cmu.edu"

@@ -158,13 +158,13 @@ def _report_text(source: str, observations, settings: DemoSettings, metrics: dic
         "# sgprob demo",
         "",
         f"Motion: {source}. Prior learned from {TRAIN_POSES} poses of frames {TRAIN_FRAMES[0]}–{TRAIN_FRAMES[1]};",
-        f"tracked {observations.n_frames} frames (from frame {TEST_START}, every 4th) at {observations.fps:g} fps from "
-        f"{len(observations.keypoints)} keypoints ({', '.join(observations.keypoints)}) with 3 px noise.",
+        (f"tracked {observations.n_frames} frames (from frame {TEST_START}, every 4th) at {observations.fps:g} fps from "
+         f"{len(observations.keypoints)} keypoints ({', '.join(observations.keypoints)}) with 3 px noise."),
         f"MAP tracks every frame; MCMC and the particle filter the first {settings.sampled_frames}"
         + (" (quick mode: short chains, not converged)." if settings.mcmc_config is not None else "."),
         "",
-        "| run | frames | MPJPE (mm) | root-relative (mm) | worst frame (mm) | 90% coverage | interval width (mm) "
-        "| image fit (px, misfit frames) | s/frame |",
+        ("| run | frames | MPJPE (mm) | root-relative (mm) | worst frame (mm) | 90% coverage | interval width (mm) "
+         "| image fit (px, misfit frames) | s/frame |"),
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in metrics.items():

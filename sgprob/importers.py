@@ -39,8 +39,17 @@ import numpy as np
 from sgprob.errors import FormatError, InputError, SgprobError
 
 __all__ = [
-    "COCO17_NAMES", "BODY25_NAMES", "COCO_TO_ASF", "COCO_TO_BVH", "BODY25_TO_ASF", "BODY25_TO_BVH",
-    "default_mapping", "import_keypoints", "read_coco_keypoints", "read_openpose_dir", "main",
+    "BODY25_NAMES",
+    "BODY25_TO_ASF",
+    "BODY25_TO_BVH",
+    "COCO17_NAMES",
+    "COCO_TO_ASF",
+    "COCO_TO_BVH",
+    "default_mapping",
+    "import_keypoints",
+    "main",
+    "read_coco_keypoints",
+    "read_openpose_dir",
 ]
 
 #: COCO-17 keypoint order of the ``keypoints`` arrays.

@@ -9,7 +9,6 @@ known ground truth.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -27,12 +26,12 @@ from .results import TrackingResult
 __all__ = [
     "OBSERVATIONS_FORMAT",
     "PAPER_KEYPOINTS",
-    "RootInit",
     "Observations",
-    "read_observations",
+    "RootInit",
     "parse_observations",
-    "write_observations",
+    "read_observations",
     "simulate",
+    "write_observations",
 ]
 
 OBSERVATIONS_FORMAT = "sgprob-observations/1"

@@ -30,7 +30,7 @@ import numpy as np
 from sgprob.errors import InputError
 from sgprob.plots import result_arrays
 
-__all__ = ["render_video", "render_frame", "rotated_camera", "bone_radii"]
+__all__ = ["bone_radii", "render_frame", "render_video", "rotated_camera"]
 
 _BACKGROUND = (245, 245, 245)
 _MARKER = (40, 170, 40)  # observed keypoints, green

@@ -55,9 +55,8 @@ def _check_shape(name: str, arr: np.ndarray, sizes: dict[str, int], fail) -> Non
         if isinstance(want, int):
             if got != want:
                 raise fail(name, f"axis {axis} must have size {want}, got shape {arr.shape}")
-        elif want in ("T", "J"):
-            if sizes.setdefault(want, got) != got:
-                raise fail(name, f"has {got} along axis {axis} where other keys have {want}={sizes[want]}")
+        elif want in ("T", "J") and sizes.setdefault(want, got) != got:
+            raise fail(name, f"has {got} along axis {axis} where other keys have {want}={sizes[want]}")
 
 
 @dataclass(eq=False)

@@ -14,6 +14,7 @@ and a test checks that the shipped file is exactly what this code writes.
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,7 @@ def _smooth(u: np.ndarray) -> np.ndarray:
 def _phase(frames: np.ndarray, keys: list[tuple[float, float]]) -> np.ndarray:
     """Piecewise smoothstep through (frame, value) keys: zero velocity at every key."""
     out = np.full(frames.shape, keys[0][1])
-    for (f0, v0), (f1, v1) in zip(keys[:-1], keys[1:]):
+    for (f0, v0), (f1, v1) in itertools.pairwise(keys):
         inside = (frames >= f0) & (frames <= f1)
         out[inside] = v0 + (v1 - v0) * _smooth((frames[inside] - f0) / (f1 - f0))
     out[frames > keys[-1][0]] = keys[-1][1]

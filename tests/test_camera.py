@@ -126,8 +126,8 @@ def test_look_at_conventions():
     np.testing.assert_allclose(cam.center, [0, 1, 5], atol=1e-12)
     np.testing.assert_allclose(cam.project([0, 1, 0]), [320, 240], atol=1e-9)
     # World +x is image right for a camera looking along -z; world up is image up (smaller v).
-    u_right, v_right = cam.project([1, 1, 0])
-    u_up, v_up = cam.project([0, 2, 0])
+    u_right, _v_right = cam.project([1, 1, 0])
+    _u_up, v_up = cam.project([0, 2, 0])
     assert u_right == pytest.approx(320 + 800 / 5)
     assert v_up == pytest.approx(240 - 800 / 5)
     np.testing.assert_allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-12)

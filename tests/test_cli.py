@@ -17,10 +17,16 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+from test_mocap_readers import (
+    ref_fk_asf,
+    ref_fk_bvh,
+    ref_read_amc,
+    ref_read_asf,
+    ref_read_bvh,
+)
 
 from sgprob.cli import main
 from sgprob.resources_path import resource_path
-from test_mocap_readers import ref_fk_asf, ref_fk_bvh, ref_read_amc, ref_read_asf, ref_read_bvh
 
 REPO = Path(__file__).resolve().parents[1]
 MM = 1e-3
@@ -41,7 +47,7 @@ def run_subprocess(*argv, env_extra=None):
     env = dict(os.environ, PYTHONPATH=str(REPO), **(env_extra or {}))
     return subprocess.run(
         [sys.executable, "-m", "sgprob.cli", *map(str, argv)],
-        capture_output=True, text=True, env=env, timeout=120,
+        capture_output=True, text=True, env=env, timeout=120, check=False,
     )
 
 

@@ -303,7 +303,7 @@ def model(good, tmp_path_factory):
 
 @pytest.mark.parametrize("case", [*OBS_CASE_NAMES, "keypoint not in the model"])
 def test_track_with_broken_observation_file(case, good, model, capsys, tmp_path):
-    files, text = good
+    _files, text = good
     if case == "keypoint not in the model":
         doc = json.loads(text["obs"])
         doc["keypoints"][0] = "LeftLeg"  # a BVH joint name; the model has the ASF skeleton
@@ -333,7 +333,7 @@ def test_track_with_a_bad_config(config, named, good, model, capsys, tmp_path):
 
 
 def test_track_without_init_and_too_few_keypoints_to_place_the_root(good, model, capsys, tmp_path):
-    files, text = good
+    _files, text = good
     doc = json.loads(text["obs"])
     del doc["init"]                                    # 2 keypoints: PnP needs 4
     bad = write(tmp_path, "no_init.json", json.dumps(doc))
@@ -553,6 +553,6 @@ def test_subprocess_broken_file(kind, good, tmp_path):
         argv = ["evaluate", "--truth", files["truth"], "--result", bad]
     env = dict(os.environ, PYTHONPATH=str(REPO), SGPROB_OFFLINE="1")
     done = subprocess.run([sys.executable, "-m", "sgprob.cli", *map(str, argv)],
-                          capture_output=True, text=True, env=env, timeout=120)
+                          capture_output=True, text=True, env=env, timeout=120, check=False)
     assert_one_line_error(done.returncode, done.stdout, done.stderr, names=bad)
     assert done.stdout == ""

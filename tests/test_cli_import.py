@@ -8,8 +8,8 @@ import pytest
 from sgprob.cli import main
 from sgprob.importers import BODY25_NAMES, BODY25_TO_BVH, COCO17_NAMES, COCO_TO_BVH
 from sgprob.observations import read_observations
-from sgprob.results import load_result
 from sgprob.resources_path import resource_path
+from sgprob.results import load_result
 
 SWING = str(resource_path("synthetic_golf.bvh"))
 

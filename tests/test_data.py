@@ -13,7 +13,13 @@ from pathlib import Path
 import pytest
 
 from sgprob import data
-from sgprob.data import find_trial, load_manifest, make_manifest, sha256_file, trial_relpath
+from sgprob.data import (
+    find_trial,
+    load_manifest,
+    make_manifest,
+    sha256_file,
+    trial_relpath,
+)
 from sgprob.errors import DataNotFoundError, InputError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -11,13 +11,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.image as mpimg  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
 
-from sgprob.diagnostics import _split_chains, diagnose, main  # noqa: E402
-from sgprob.errors import InputError  # noqa: E402
-from sgprob.results import TrackingResult  # noqa: E402
+from sgprob.diagnostics import _split_chains, diagnose, main
+from sgprob.errors import InputError
+from sgprob.results import TrackingResult
 
 NAMES = np.array(["root", "lfemur", "ltibia", "head"])
 T, S, J, Q = 5, 120, 4, 2
@@ -43,11 +43,11 @@ def files(tmp_path_factory):
     full = TrackingResult(
         joint_names=NAMES, joints3d=s3d.mean(1), root=np.zeros((T, 6)), backend="mcmc", prior="sgplvm",
         joints3d_q05=q05, joints3d_q95=q95,
-        extras=dict(samples_latent=lat, samples3d=s3d, ess=rng.uniform(50, 200, (T, Q)),
-                    ess_bulk=np.array([300.0, 250, 20, 400, 350]), ess_tail=rng.uniform(50, 200, T),
-                    rhat=np.array([1.01, 1.02, 1.4, 1.0, 1.01]),
-                    acceptance=rng.uniform(0.2, 0.5, T), autocorr_time=rng.uniform(5, 20, T), chains=np.int64(3),
-                    reprojection_rms_px=np.array([3.5, 4.0, 12.0, np.nan, 4.4]), sigma_px=np.float64(3.0)))
+        extras={"samples_latent": lat, "samples3d": s3d, "ess": rng.uniform(50, 200, (T, Q)),
+                    "ess_bulk": np.array([300.0, 250, 20, 400, 350]), "ess_tail": rng.uniform(50, 200, T),
+                    "rhat": np.array([1.01, 1.02, 1.4, 1.0, 1.01]),
+                    "acceptance": rng.uniform(0.2, 0.5, T), "autocorr_time": rng.uniform(5, 20, T), "chains": np.int64(3),
+                    "reprojection_rms_px": np.array([3.5, 4.0, 12.0, np.nan, 4.4]), "sigma_px": np.float64(3.0)})
     full.save(d / "full.npz")
     # Truth that is inside [q05, q95] exactly for the first two joints and outside for the others.
     covered = np.where(np.arange(J)[None, :, None] < 2, 0.5 * (q05 + q95), q95 + 1.0)
@@ -158,7 +158,7 @@ def test_runs_as_a_module(files, tmp_path):
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, "-m", "sgprob.diagnostics", "--result", str(files / "map.npz"),
                            "--out", str(tmp_path / "m")], capture_output=True, text=True, cwd=root,
-                          env={**os.environ, "PYTHONPATH": str(root)}, timeout=120)
+                          env={**os.environ, "PYTHONPATH": str(root)}, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "m" / "summary.json").is_file()
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from test_mocap_readers import SYNTH_ASF, synth_amc_text, synth_bvh_text
 
 from sgprob.errors import FormatError
 from sgprob.mocap import read_amc, read_asf, read_bvh
-from test_mocap_readers import SYNTH_ASF, synth_amc_text, synth_bvh_text
 
 AMC = synth_amc_text(n_frames=3)
 BVH = synth_bvh_text(n_frames=3)

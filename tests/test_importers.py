@@ -10,8 +10,17 @@ import pytest
 from sgprob.camera import Camera
 from sgprob.errors import FormatError, InputError
 from sgprob.importers import (
-    BODY25_NAMES, BODY25_TO_ASF, BODY25_TO_BVH, COCO17_NAMES, COCO_TO_ASF, COCO_TO_BVH, default_mapping,
-    import_keypoints, main, read_coco_keypoints, read_openpose_dir,
+    BODY25_NAMES,
+    BODY25_TO_ASF,
+    BODY25_TO_BVH,
+    COCO17_NAMES,
+    COCO_TO_ASF,
+    COCO_TO_BVH,
+    default_mapping,
+    import_keypoints,
+    main,
+    read_coco_keypoints,
+    read_openpose_dir,
 )
 from sgprob.observations import read_observations, write_observations
 

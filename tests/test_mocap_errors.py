@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.io
+from test_mocap_readers import SYNTH_ASF, synth_amc_text, synth_bvh_text
 
 from sgprob.errors import DataNotFoundError, FormatError, InputError
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
-from test_mocap_readers import SYNTH_ASF, synth_amc_text, synth_bvh_text
 
 AMC = synth_amc_text(n_frames=3)
 BVH = synth_bvh_text(n_frames=3)

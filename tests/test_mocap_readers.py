@@ -7,6 +7,8 @@ conventions of the CMU tools / AMCParser (ASF, AMC) and of the BVH format.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
@@ -19,9 +21,9 @@ INCH = 0.0254
 
 # ----------------------------------------------------------------------------- reference code
 def ref_read_asf(path):
-    lines = [l.split("#")[0].strip() for l in open(path).read().splitlines()]
+    lines = [l.split("#")[0].strip() for l in Path(path).read_text().splitlines()]
     asf = {"bones": {}, "children": {}, "length": 1.0, "deg": True}
-    section, bone, limits = None, None, False
+    section, bone = None, None
     for l in lines:
         if not l:
             continue
@@ -58,7 +60,7 @@ def ref_read_asf(path):
 
 def ref_read_amc(path):
     frames = []
-    for l in open(path).read().splitlines():
+    for l in Path(path).read_text().splitlines():
         t = l.split()
         if not t or t[0].startswith((":", "#")):
             continue
@@ -105,7 +107,8 @@ def ref_fk_asf(asf, frame):
 
 def ref_read_bvh(path):
     """-> (joints: list of dict(name, parent, offset, channels)), frames (T, C), frame time."""
-    text = open(path, newline="").read().replace("\r\n", "\n").replace("\r", "\n")
+    with open(path, newline="") as f:
+        text = f.read().replace("\r\n", "\n").replace("\r", "\n")
     head, motion = text.split("MOTION")
     tokens = head.replace("{", " { ").replace("}", " } ").split()
     joints, stack, i = [], [], 1

@@ -80,7 +80,7 @@ def test_jacobian_structure(walk):
     _, jac = sk.jacobian(walk.channels[0])
     c = sk.channel_index("ltibia.rx")
     moved = np.flatnonzero(np.abs(jac[:, :, c]).max(axis=1) > 0)
-    assert set(sk.names[j] for j in moved) == {"ltibia", "lfoot", "ltoes"}
+    assert {sk.names[j] for j in moved} == {"ltibia", "lfoot", "ltoes"}
     np.testing.assert_array_equal(jac[0, :, 0], [1, 0, 0])
     np.testing.assert_allclose(jac[0, :, 3:6], 0, atol=1e-15)
 
@@ -217,21 +217,21 @@ def test_index_and_names(walk):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(parents=[-1, 1]), "topological"),
-        (dict(names=["a", "a"]), "duplicate"),
-        (dict(channels=[(0, "rx"), (0, "rx")]), "same channel"),
-        (dict(channels=[(0, "qx")]), "unknown channel kind"),
-        (dict(channels=[(5, "rx")]), "out of range"),
-        (dict(rotation_order=["xy", ""]), "rotation_order"),
-        (dict(pre_rotation=np.tile(2 * np.eye(3), (2, 1, 1))), "rotation matrices"),
-        (dict(offsets=np.full((2, 3), np.inf)), "offsets"),
+        ({"parents": [-1, 1]}, "topological"),
+        ({"names": ["a", "a"]}, "duplicate"),
+        ({"channels": [(0, "rx"), (0, "rx")]}, "same channel"),
+        ({"channels": [(0, "qx")]}, "unknown channel kind"),
+        ({"channels": [(5, "rx")]}, "out of range"),
+        ({"rotation_order": ["xy", ""]}, "rotation_order"),
+        ({"pre_rotation": np.tile(2 * np.eye(3), (2, 1, 1))}, "rotation matrices"),
+        ({"offsets": np.full((2, 3), np.inf)}, "offsets"),
     ],
 )
 def test_constructor_rejects_bad_input(kwargs, match):
-    base = dict(
-        names=["a", "b"], parents=[-1, 0], offsets=np.zeros((2, 3)), offset_in_own_frame=[True, True],
-        pre_rotation=np.tile(np.eye(3), (2, 1, 1)), channels=[(0, "rx"), (1, "rz")],
-    )
+    base = {
+        "names": ["a", "b"], "parents": [-1, 0], "offsets": np.zeros((2, 3)), "offset_in_own_frame": [True, True],
+        "pre_rotation": np.tile(np.eye(3), (2, 1, 1)), "channels": [(0, "rx"), (1, "rz")],
+    }
     base.update(kwargs)
     with pytest.raises(InputError, match=match):
         Skeleton(**base)

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_sgplvm import curve_poses, fd
 
 from sgprob.errors import InputError
 from sgprob.models import PPCA
-
-from test_sgplvm import curve_poses, fd
 
 
 @pytest.fixture(scope="module", params=["none", "std"])
@@ -45,11 +44,11 @@ def test_marginal_covariance_is_ppca(model):
 def test_gradients(model):
     rng = np.random.default_rng(1)
     x, y = rng.normal(size=(3, 2)), model.Y[:3] + 0.1
-    L, gx, gy = model.pose_nll_grad(x, y)
+    _L, gx, gy = model.pose_nll_grad(x, y)
     for b in range(3):
-        np.testing.assert_allclose(gx[b], fd(lambda z: model.pose_nll(z, y[b]), x[b]), rtol=1e-6,
+        np.testing.assert_allclose(gx[b], fd(lambda z, b=b: model.pose_nll(z, y[b]), x[b]), rtol=1e-6,
                                    atol=1e-6)
-        np.testing.assert_allclose(gy[b], fd(lambda z: model.pose_nll(x[b], z), y[b]), rtol=1e-6,
+        np.testing.assert_allclose(gy[b], fd(lambda z, b=b: model.pose_nll(x[b], z), y[b]), rtol=1e-6,
                                    atol=1e-6)
     _, _, dm, dv = model.predict_grad(x)
     assert dm.shape == (3, model.pose_dim, 2) and np.all(dv == 0)

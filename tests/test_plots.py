@@ -5,15 +5,15 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.image as mpimg  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
 
-from sgprob.errors import InputError  # noqa: E402
-from sgprob.models.sgplvm import SGPLVM  # noqa: E402
-from sgprob.plots import latent_map, plot_latent, plot_uncertainty  # noqa: E402
-from sgprob.results import TrackingResult  # noqa: E402
+from sgprob.errors import InputError
+from sgprob.models.sgplvm import SGPLVM
+from sgprob.plots import latent_map, plot_latent, plot_uncertainty
+from sgprob.results import TrackingResult
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def make_result(T=15, J=4, with_q=True, rng=0):
     truth = np.cumsum(rng.normal(scale=0.02, size=(T, J, 3)), axis=0)
     est = truth + rng.normal(scale=0.01, size=truth.shape)
     width = np.linspace(0.01, 0.2, J)[None, :, None]
-    kw = dict(joints3d_q05=est - width, joints3d_q95=est + width) if with_q else {}
+    kw = {"joints3d_q05": est - width, "joints3d_q95": est + width} if with_q else {}
     res = TrackingResult(joint_names=names, joints3d=est, root=np.zeros((T, 6)), backend="mcmc", prior="sgplvm", **kw)
     tr = TrackingResult(joint_names=names, joints3d=truth, root=np.zeros((T, 6)), backend="truth", prior="none")
     return res, tr
@@ -130,7 +130,7 @@ def test_plot_uncertainty_band_and_truth(tmp_path):
 
 
 def test_plot_uncertainty_defaults_and_errors():
-    res, tr = make_result()
+    res, _tr = make_result()
     axes = plot_uncertainty(res)
     # Default: the joints with the widest intervals first (head, ltibia, lfemur).
     assert axes[0, 0].get_ylabel().startswith("head")

@@ -70,7 +70,7 @@ def test_volumetric_painter_order_near_bone_on_top():
     img = render_frame(sk, cam, J, style="volumetric", radii=radii)
     crossing = cam.project(np.array([0.5, 1.4, 0.5]))
     u, v = np.round(crossing).astype(int)
-    b, g, r = img[v, u].astype(int)
+    b, _g, r = img[v, u].astype(int)
     assert r > b, "the right (red) bone is nearer and must be drawn over the left (blue) one"
 
 
@@ -153,7 +153,7 @@ def test_uncertainty_samples_and_boxes_tint_the_image(tmp_path):
     samples = np.repeat((J + shift)[:, None], 3, axis=1)  # (T, S, J, 3)
     probe = cam.project(0.5 * (J[0, 0] + J[0, 1]) + shift)
     img = render_frame(two_bone_skeleton(), cam, J[0], samples=samples[0])
-    px = img[int(round(probe[1])), int(round(probe[0]))].astype(int)
+    px = img[round(probe[1]), round(probe[0])].astype(int)
     assert not np.all(px == BACKGROUND) and np.all(px > 120), "a faint, not opaque, sample line"
     box = render_frame(two_bone_skeleton(), cam, J[0], q05=J[0] - 0.2, q95=J[0] + 0.2)
     assert not is_background(box, cam.project(J[0, 1] + [0.1, 0.1, 0]))

@@ -17,18 +17,18 @@ def make_result(T=5, quantiles=True, rng=0, **overrides) -> TrackingResult:
     rng = np.random.default_rng(rng)
     J = len(NAMES)
     joints = rng.normal(size=(T, J, 3))
-    kwargs = dict(
-        joint_names=np.array(NAMES),
-        joints3d=joints,
-        root=rng.normal(size=(T, 6)),
-        backend="mcmc",
-        prior="sgplvm",
-        latent=rng.normal(size=(T, 2)),
-        pose=rng.normal(size=(T, 7)),
-        log_posterior=rng.normal(size=T),
-        runtime_s=rng.random(T),
-        extras={"ess": rng.random(T), "acceptance": rng.random(T), "samples3d": rng.normal(size=(T, 3, J, 3))},
-    )
+    kwargs = {
+        "joint_names": np.array(NAMES),
+        "joints3d": joints,
+        "root": rng.normal(size=(T, 6)),
+        "backend": "mcmc",
+        "prior": "sgplvm",
+        "latent": rng.normal(size=(T, 2)),
+        "pose": rng.normal(size=(T, 7)),
+        "log_posterior": rng.normal(size=T),
+        "runtime_s": rng.random(T),
+        "extras": {"ess": rng.random(T), "acceptance": rng.random(T), "samples3d": rng.normal(size=(T, 3, J, 3))},
+    }
     if quantiles:
         kwargs["joints3d_q05"] = joints - 0.1
         kwargs["joints3d_q95"] = joints + 0.1
@@ -85,20 +85,20 @@ def _good_arrays():
 @pytest.mark.parametrize(
     "change, field",
     [
-        (dict(format=np.str_("sgprob-result/2")), "format"),
-        (dict(format=np.array(["sgprob-result/1"])), "format"),
-        (dict(joints3d=None), "joints3d"),
-        (dict(root=None), "root"),
-        (dict(backend=None), "backend"),
-        (dict(joints3d=np.zeros((5, 4, 2))), "joints3d"),
-        (dict(joints3d=np.zeros((5, 3, 3))), "joints3d"),
-        (dict(root=np.zeros((6, 6))), "root"),
-        (dict(root=np.zeros((5, 7))), "root"),
-        (dict(latent=np.zeros(5)), "latent"),
-        (dict(joints3d_q95=None), "joints3d_q95"),
-        (dict(joint_names=np.arange(4)), "joint_names"),
-        (dict(backend=np.array([1.0])), "backend"),
-        (dict(joints3d=np.full((5, 4, 3), "x")), "joints3d"),
+        ({"format": np.str_("sgprob-result/2")}, "format"),
+        ({"format": np.array(["sgprob-result/1"])}, "format"),
+        ({"joints3d": None}, "joints3d"),
+        ({"root": None}, "root"),
+        ({"backend": None}, "backend"),
+        ({"joints3d": np.zeros((5, 4, 2))}, "joints3d"),
+        ({"joints3d": np.zeros((5, 3, 3))}, "joints3d"),
+        ({"root": np.zeros((6, 6))}, "root"),
+        ({"root": np.zeros((5, 7))}, "root"),
+        ({"latent": np.zeros(5)}, "latent"),
+        ({"joints3d_q95": None}, "joints3d_q95"),
+        ({"joint_names": np.arange(4)}, "joint_names"),
+        ({"backend": np.array([1.0])}, "backend"),
+        ({"joints3d": np.full((5, 4, 3), "x")}, "joints3d"),
     ],
 )
 def test_load_rejects_with_field(tmp_path, change, field):

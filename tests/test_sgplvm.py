@@ -82,9 +82,9 @@ def test_pose_nll_grad_matches_finite_differences(model):
     L, gx, gy = model.pose_nll_grad(x, y)
     np.testing.assert_allclose(L, model.pose_nll(x, y))
     for b in range(4):
-        np.testing.assert_allclose(gx[b], fd(lambda z: model.pose_nll(z, y[b]), x[b]),
+        np.testing.assert_allclose(gx[b], fd(lambda z, b=b: model.pose_nll(z, y[b]), x[b]),
                                    rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(gy[b], fd(lambda z: model.pose_nll(x[b], z), y[b]),
+        np.testing.assert_allclose(gy[b], fd(lambda z, b=b: model.pose_nll(x[b], z), y[b]),
                                    rtol=1e-5, atol=1e-6)
 
 
@@ -92,7 +92,7 @@ def test_predict_grad_matches_finite_differences(model):
     x = np.array([[0.3, -0.2], [1.0, 0.5]])
     _, _, dm, dv = model.predict_grad(x)
     for b in range(2):
-        num_m = np.stack([fd(lambda z: model.predict(z)[0][d], x[b])
+        num_m = np.stack([fd(lambda z, d=d: model.predict(z)[0][d], x[b])
                           for d in range(model.pose_dim)])
         np.testing.assert_allclose(dm[b], num_m, rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(dv[b], fd(lambda z: model.predict(z)[1], x[b]), rtol=1e-5,

@@ -62,7 +62,7 @@ def read_gpmat_mat(path, skeleton: Skeleton, trial=None, fps: float = GPMAT_FPS)
         raise InputError(f"skeleton must be a Skeleton, got {type(skeleton).__name__}")
     try:
         d = scipy.io.loadmat(str(p))
-    except Exception as e:  # scipy raises several unrelated types for corrupt files
+    except Exception as e:  # noqa: BLE001 - scipy raises several unrelated types for corrupt files
         raise FormatError(f"not a readable MATLAB file: {e}", path=p) from None
     for k in ("Y", "lbls"):
         if k not in d:

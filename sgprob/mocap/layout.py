@@ -53,7 +53,7 @@ class PoseLayout:
         self.fixed_index = np.flatnonzero(mask)
 
     @classmethod
-    def from_motion(cls, motion: Motion, min_std: float = 1e-6) -> "PoseLayout":
+    def from_motion(cls, motion: Motion, min_std: float = 1e-6) -> PoseLayout:
         """Layout of ``motion``: G = the root channels; y = non-root rotation channels with standard
         deviation over the frames greater than ``min_std`` (radians); fixed values = the per-channel
         median (exactly the value of a constant channel)."""
@@ -115,7 +115,7 @@ class PoseLayout:
         }
 
     @classmethod
-    def from_arrays(cls, arrays, path=None) -> "PoseLayout":
+    def from_arrays(cls, arrays, path=None) -> PoseLayout:
         """Rebuild from :meth:`to_arrays` output; FormatError naming the bad field."""
         for k in ("channel_names", "g_index", "y_index", "fixed_values"):
             if k not in arrays:

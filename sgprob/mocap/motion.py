@@ -55,7 +55,7 @@ class Motion:
         """Joint positions of every frame, ``(T, J, 3)`` metres."""
         return self.skeleton.forward(self.channels)
 
-    def frames(self, start: int | None = None, stop: int | None = None, step: int | None = None) -> "Motion":
+    def frames(self, start: int | None = None, stop: int | None = None, step: int | None = None) -> Motion:
         """Frames ``start:stop:step`` (Python slice semantics) as a new Motion with ``fps / step``."""
         step_ = 1 if step is None else int(step)
         if step_ <= 0:
@@ -65,7 +65,7 @@ class Motion:
             raise InputError(f"frames({start}, {stop}, {step}) selects no frame of {self.n_frames}")
         return Motion(self.skeleton, ch, self.fps / step_, self.source)
 
-    def with_skeleton(self, skeleton: Skeleton) -> "Motion":
+    def with_skeleton(self, skeleton: Skeleton) -> Motion:
         """The same channel values on another skeleton with identical channels (e.g.
         ``skeleton.scaled(f)``: longer bones, same root trajectory)."""
         if not isinstance(skeleton, Skeleton) or skeleton.channel_names != self.skeleton.channel_names:

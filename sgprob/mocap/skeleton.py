@@ -531,7 +531,7 @@ class Skeleton:
                          for ci in self.root_channel_index])
 
     # ------------------------------------------------------------------ variants and I/O
-    def scaled(self, factor: float) -> "Skeleton":
+    def scaled(self, factor: float) -> Skeleton:
         """A copy with every offset (bone length) and the file length unit multiplied by ``factor``."""
         f = float(factor)
         if not (np.isfinite(f) and f > 0):
@@ -558,7 +558,7 @@ class Skeleton:
         }
 
     @classmethod
-    def from_arrays(cls, arrays, path=None) -> "Skeleton":
+    def from_arrays(cls, arrays, path=None) -> Skeleton:
         """Rebuild a skeleton from :meth:`to_arrays` output (e.g. an NPZ); FormatError if invalid."""
         keys = ("names", "parents", "offsets", "offset_in_own_frame", "pre_rotation",
                 "channel_joint", "channel_kind", "rotation_order", "limits", "length_unit", "angle_unit")

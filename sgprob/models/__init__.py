@@ -4,4 +4,4 @@ from sgprob.models.io import FORMAT, PriorBundle, load_model, save_model
 from sgprob.models.pca import PPCA
 from sgprob.models.sgplvm import SGPLVM
 
-__all__ = ["SGPLVM", "PPCA", "PriorBundle", "save_model", "load_model", "FORMAT"]
+__all__ = ["FORMAT", "PPCA", "SGPLVM", "PriorBundle", "load_model", "save_model"]

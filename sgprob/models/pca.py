@@ -119,7 +119,7 @@ class PPCA(LatentPrior):
                 "dropped": self.dropped}
 
     @classmethod
-    def from_arrays(cls, arrays: dict) -> "PPCA":
+    def from_arrays(cls, arrays: dict) -> PPCA:
         """Inverse of :meth:`to_arrays`; shapes are validated by ``sgprob.models.io``."""
         m = cls()
         m.X = np.asarray(arrays["X"], float)

@@ -217,7 +217,7 @@ class SGPLVM(LatentPrior):
              min_separation, n_outer, maxiter, min_std):
         as_generator(rng)
         Y, keep = check_training_poses(Y, latent_dim, min_std)
-        N, D = Y.shape
+        N = Y.shape[0]
         if schedule not in ("joint", "ivm"):
             raise InputError(f"schedule must be 'joint' or 'ivm', got {schedule!r}")
         M = default_active_size(N) if active_set is None else active_set
@@ -294,9 +294,8 @@ class SGPLVM(LatentPrior):
                     X[inactive] = self._minimise_latents(X[inactive], Y[inactive], maxiter)
         self._set_state(X, Y, Yc, keep, active, log_beta, log_gamma, u, scale_floor)
         self.objective = float(obj)
-        self.info = dict(schedule=schedule, active_size=int(M), scale_floor=float(scale_floor),
-                         noise_floor=float(noise_floor), n_outer=int(n_outer),
-                         n_lbfgs=n_lbfgs)
+        self.info = {"schedule": schedule, "active_size": int(M), "scale_floor": float(scale_floor),
+                     "noise_floor": float(noise_floor), "n_outer": int(n_outer), "n_lbfgs": n_lbfgs}
         return self
 
     def _set_state(self, X, Y, Yc, keep, active, log_beta, log_gamma, u, scale_floor):
@@ -369,7 +368,7 @@ class SGPLVM(LatentPrior):
                 "dropped": self.dropped}
 
     @classmethod
-    def from_arrays(cls, arrays: dict) -> "SGPLVM":
+    def from_arrays(cls, arrays: dict) -> SGPLVM:
         """Inverse of :meth:`to_arrays`; shapes are validated by ``sgprob.models.io``."""
         m = cls()
         m.X = np.asarray(arrays["X"], float)
