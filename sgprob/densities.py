@@ -495,6 +495,8 @@ class SecondOrderDynamics:
         prev1 = _as_theta(prev1, self.dim)
         prev2 = _as_theta(prev2, self.dim)
         self._gy = np.r_[np.arange(self.dim)[sl_G], np.arange(self.dim)[sl_y]]
+        # G and y are the leading, adjacent blocks of θ (_blocks checks it): the batched methods slice them.
+        self._block = slice(0, len(self._gy))
         try:
             sg = np.broadcast_to(np.asarray(sigma_G, dtype=float), (6,))
             sy = np.broadcast_to(np.asarray(sigma_y, dtype=float), (sl_y.stop - sl_y.start,))
@@ -583,13 +585,13 @@ class SecondOrderDynamics:
         return value, grad, curvature
 
     def logp_batch(self, thetas) -> np.ndarray:
-        return self._value((_as_thetas(thetas, self.dim)[:, self._gy] - self.mean) / self.sigma)
+        return self._value((_as_thetas(thetas, self.dim)[:, self._block] - self.mean) / self.sigma)
 
     def logp_and_grad_batch(self, thetas) -> tuple[np.ndarray, np.ndarray]:
         thetas = _as_thetas(thetas, self.dim)
-        z = (thetas[:, self._gy] - self.mean) / self.sigma
+        z = (thetas[:, self._block] - self.mean) / self.sigma
         grad = np.zeros(thetas.shape)
-        grad[:, self._gy] = -self._weights(z) * z / self.sigma
+        grad[:, self._block] = -(z if self.rotation_df is None else self._weights(z) * z) / self.sigma
         return self._value(z), grad
 
 

@@ -335,33 +335,25 @@ class _DeltaDensity(Reparametrized):
         self._pose_prior = pose_prior
         self._relief = (1.0 - self._weight * pose_prior.variance_weight) * 0.5 * pose_prior.prior.pose_dim
 
-    def _plus_prior(self, lp, u, var) -> np.ndarray:
-        """``lp (B,)`` plus the pose prior in φ with the log-Jacobian."""
-        sl = self._coords.params.slices
-        return lp - 0.5 * self._weight * (np.sum(u[:, sl["y"]] ** 2, axis=1) + np.sum(u[:, sl["x"]] ** 2, axis=1)) \
-            + self._relief * np.log(var) - self._log_w
-
     def logp_batch(self, us) -> np.ndarray:
         u = as_thetas(us, self.dim, "us")
         theta, var = self._coords.theta_and_variance(u)
-        return self._plus_prior(sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest), u, var)
+        lp = sum(np.asarray(c.logp_batch(theta), dtype=float) for c in self._rest)
+        return lp + self._coords.extra(u, var, self._weight, self._relief) - self._log_w
 
     def logp_and_grad_batch(self, us) -> tuple[np.ndarray, np.ndarray]:
         """The batched value above and its gradient: the other components' θ-gradients pulled back to φ, plus
         the closed-form prior's own (one ``predict_grad`` for all of it)."""
         u = as_thetas(us, self.dim, "us")
-        sl = self._coords.params.slices
-        mean, var, dmean, dvar = self._pose_prior.prior.predict_grad(u[:, sl["x"]])
-        theta, vjp = self._coords.pullback(u, mean, var, dmean, dvar)
+        mean, var, dmean, dvar = self._pose_prior.prior.predict_grad(u[:, self._coords.params.slices["x"]])
+        theta = self._coords.theta_at(u, mean, var)
         value, g = np.zeros(len(u)), np.zeros(u.shape)
         for c in self._rest:
             v, grad = logp_and_grad_batch(c, theta)
             value += v
             g += grad
-        grad = vjp(g)
-        grad[:, sl["y"]] -= self._weight * u[:, sl["y"]]
-        grad[:, sl["x"]] += -self._weight * u[:, sl["x"]] + self._relief * dvar / var[:, None]
-        return self._plus_prior(value, u, var), grad
+        grad, extra = self._coords.pull_back(u, g, var, dmean, dvar, self._weight, self._relief)
+        return value + extra - self._log_w, grad
 
 
 def delta_density(posterior, prior, params: ParameterLayout) -> Reparametrized:
