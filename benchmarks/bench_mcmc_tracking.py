@@ -22,6 +22,11 @@ Parts (``--parts``, comma-separated):
   (``grid_marginal``): its coverage and PIT histograms, and with ``--compare`` (an sbc part's JSON) the draws
   where it and the sampler disagree, over the draws both have. About 16 s per draw and core; ``--reference`` (the
   JSON of an earlier run) reuses its per-draw rows instead.
+- ``gradient``: the Hamiltonian move's unit of work, the batched value and gradient of one frame's sampled density
+  (φ whitened at the mode by the Laplace fit) for ``n_walkers`` points around the mode, at ``GRADIENT_FRAMES`` of
+  the golf and walk sequences with the MAP history: median ms per call over ``--repeats`` rounds of 300 calls,
+  and the same for each of the posterior's other components at θ(φ). Run it with ``PYTHONPATH`` at a worktree of
+  another commit to compare the two (the part uses only the public API).
 
 Run (2 cores)::
 
@@ -34,6 +39,7 @@ Run (2 cores)::
         --compare mcmc_sbc.json --out mcmc_sbc_reference.json
     PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts sbc_reference --draws 200 \
         --reference mcmc_sbc_reference.json --compare another_sbc.json --out compared.json
+    PYTHONPATH=. python benchmarks/bench_mcmc_tracking.py --parts gradient --out mcmc_gradient.json
 
 The data directory comes from ``$SGPROB_DATA_DIR`` (default ``/work/shared/data/cmu``).
 """
@@ -53,9 +59,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
 from sgprob.inference import pose_mcmc as pm
 from sgprob.inference.convergence import unmixed
+from sgprob.logdensity import Reparametrized, logp_and_grad_batch
 from sgprob.mocap import read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
@@ -160,6 +168,52 @@ def part_walk(args) -> dict:
     bundle, obs, truth = walk(args.frames)
     return {history: summarise(pm.track(bundle, obs, rng=0, n_jobs=args.jobs, config=replace(args.mcmc, history=history)),
                                truth) for history in ("gaussian", "map")}
+
+
+def map_pass(bundle, obs, config: pm.McmcConfig, frames: int):
+    """The MAP tracker over the first ``frames`` frames: ``(model, histories, estimates)``, the history each frame
+    was conditioned on and its MAP θ - what ``pm.track(..., history="map")`` samples each frame around."""
+    state = map_backend.init(bundle, obs, config=config.map_config)
+    histories, estimates = [], []
+    for t in range(frames):
+        histories.append(state.history)
+        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
+        estimates.append(state.estimate.theta)
+    return state.model, histories, estimates
+
+
+GRADIENT_FRAMES = {"golf": (10, 63), "walk": (30, 91)}
+
+
+def part_gradient(args) -> dict:
+    config = replace(args.mcmc, history="map")
+    out = {}
+
+    def median_ms(density, points):
+        rounds = []
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            for _ in range(300):
+                logp_and_grad_batch(density, points)
+            rounds.append((time.perf_counter() - started) / 300 * 1e3)
+        return float(np.median(rounds))
+
+    for name, frames in GRADIENT_FRAMES.items():
+        bundle, obs, _ = golf(80) if name == "golf" else walk(102)
+        model, histories, estimates = map_pass(bundle, obs, config, max(frames) + 1)
+        for t in frames:
+            posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], histories[t],
+                                                    config.variance_weight)
+            base = pm.delta_density(posterior, model.prior, model.params)
+            phi = base.to_u(estimates[t])
+            white = Reparametrized.affine(base, phi, pm.laplace(base, phi, config.hessian_step)[1])
+            u = np.random.default_rng(t).standard_normal((config.n_walkers, white.dim))
+            theta = base.to_theta(white.to_theta(u))
+            row = {"whitened_density_ms": median_ms(white, u)}
+            for component in posterior.components:
+                row[type(component).__name__ + "_ms"] = median_ms(component, theta)
+            out[f"{name}_{t}"] = row
+    return out
 
 
 SBC_JOINTS = ["Head_end", "LeftHand", "RightFoot"]
@@ -360,7 +414,7 @@ def _conditional_laplace(base, rest, xs, X, Z, iterations: int = 40, h: float = 
 
 
 PARTS = {"cost": part_cost, "jobs": part_jobs, "walk": part_walk, "sbc": part_sbc,
-         "sbc_reference": part_sbc_reference}
+         "sbc_reference": part_sbc_reference, "gradient": part_gradient}
 
 
 def main() -> None:
@@ -369,6 +423,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--draws", type=int, default=200)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=7, help="gradient: rounds of timing per density")
     parser.add_argument("--latent", default="isotropic,training",
                         help="latent densities of the sbc part (pose_mcmc.calibrate's latent)")
     parser.add_argument("--out", default="bench_mcmc_tracking.json")

@@ -47,13 +47,7 @@ def main(argv=None) -> int:
     frames = [int(f) for f in args.frames.split(",")]
     bundle, obs, truth = bench_mcmc_tracking.golf(80) if args.sequence == "golf" else bench_mcmc_tracking.walk(102)
     config = replace(pm.McmcConfig(**json.loads(args.config)), history="map")
-    state = map_backend.init(bundle, obs, config=config.map_config)
-    histories, estimates = [], []
-    for t in range(obs.uv.shape[0]):
-        histories.append(state.history)
-        state = map_backend.step(state, obs.uv[t], obs.confidence[t])
-        estimates.append(state.estimate.theta)
-    model = state.model
+    model, histories, estimates = bench_mcmc_tracking.map_pass(bundle, obs, config, obs.uv.shape[0])
     rngs = mcmc.spawn_generators(np.random.default_rng(0), len(estimates))   # as track(rng=0) spawns them
     x = model.params.slices["x"]
     print("frame   s  steps  tau  ESS bulk  R-hat accept | proposal: t's  ESS | draws in u: cov eigenvalues  |mean|"

@@ -63,8 +63,8 @@ class DeltaCoordinates:
         where ``extra = −weight (|δ|² + |x|²)/2 + relief · ln σ²(x)`` (``(…,)``; the closed-form pose prior and
         log-Jacobian of :func:`sgprob.inference.pose_mcmc.delta_density`; zero by default).
 
-        One compiled pass per row: the same chain rule in numpy took ~20 array operations, a fifth of the time
-        of a 16-walker gradient of the Hamiltonian move (``docs/uncertainty.md``).
+        One compiled pass per row: the same chain rule in numpy took ~20 array operations, 0.08 of the 0.32 ms
+        of a 16-walker gradient of the Hamiltonian move on walk frame 91 (``docs/uncertainty.md``).
         """
         phi = np.asarray(phi, dtype=float)
         rows = phi.reshape(-1, self.dim)
