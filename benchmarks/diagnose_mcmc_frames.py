@@ -17,6 +17,7 @@ Run::
     PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 8,14,48,49,51,68
     PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 14,49,51 --config '{"proposal_df": 8}'
     PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --sequence walk --frames 91
+    PYTHONPATH=. python benchmarks/diagnose_mcmc_frames.py --frames 0,63 --laplace
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import numpy as np
 from sgprob.inference import map as map_backend
 from sgprob.inference import mcmc
 from sgprob.inference import pose_mcmc as pm
+from sgprob.logdensity import logp_and_grad_batch
 
 
 def main(argv=None) -> int:
@@ -43,11 +45,18 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", default="8,14,48,49,51,68", help="comma-separated frames of the sequence")
     parser.add_argument("--config", default="{}", help="JSON overrides of McmcConfig fields")
     parser.add_argument("--sequence", choices=("golf", "walk"), default="golf")
+    parser.add_argument("--laplace", action="store_true",
+                        help="instead of sampling: the Laplace fit at each frame's MAP point in φ against a Hessian "
+                             "from central differences of the analytic gradient, and its eigenvalues near 1")
     args = parser.parse_args(argv)
     frames = [int(f) for f in args.frames.split(",")]
     bundle, obs, truth = bench_mcmc_tracking.golf(80) if args.sequence == "golf" else bench_mcmc_tracking.walk(102)
     config = replace(pm.McmcConfig(**json.loads(args.config)), history="map")
     model, histories, estimates = bench_mcmc_tracking.map_pass(bundle, obs, config, obs.uv.shape[0])
+    if args.laplace:
+        for t in frames:
+            print(t, laplace_check(model, obs, histories[t], estimates[t], t, config))
+        return 0
     rngs = mcmc.spawn_generators(np.random.default_rng(0), len(estimates))   # as track(rng=0) spawns them
     x = model.params.slices["x"]
     print("frame   s  steps  tau  ESS bulk  R-hat accept | proposal: t's  ESS | draws in u: cov eigenvalues  |mean|"
@@ -69,6 +78,24 @@ def main(argv=None) -> int:
               f" | {eig.min():5.2f}-{eig.max():5.2f} {np.linalg.norm(u.mean(axis=0)):5.2f}"
               f" | {np.quantile(var, 0.05):.4f}-{np.quantile(var, 0.95):.4f} {var_mode:.4f} | {error:5.1f}", flush=True)
     return 0
+
+
+def laplace_check(model, obs, history, theta_map, t, config, h: float = 1e-5) -> dict:
+    """The Laplace precision of ``pm.laplace`` (finite differences of values) at frame t's MAP point in φ, against
+    ``−(∇logp(φ + h e_i) − ∇logp(φ − h e_i)) / 2h`` from the analytic gradient: the relative Frobenius error,
+    the eigenvalue range, and how many eigenvalues lie within 2 % of 1 - a cluster inside which the
+    eigenvectors, and so the whitened coordinates, are defined only up to a rotation."""
+    posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], history, config.variance_weight)
+    base = pm.delta_density(posterior, model.prior, model.params)
+    phi = base.to_u(theta_map)
+    precision = pm.laplace(base, phi, config.hessian_step)[0]
+    steps = h * np.eye(len(phi))
+    hessian = -(logp_and_grad_batch(base, phi + steps)[1] - logp_and_grad_batch(base, phi - steps)[1]) / (2 * h)
+    hessian = 0.5 * (hessian + hessian.T)
+    lam = np.linalg.eigvalsh(precision)
+    return {"relative_error": float(np.linalg.norm(precision - hessian) / np.linalg.norm(hessian)),
+            "eigenvalues": [float(lam.min()), float(lam.max())], "dim": len(phi),
+            "within_2pct_of_1": int(np.sum(np.abs(lam - 1.0) < 0.02))}
 
 
 if __name__ == "__main__":
