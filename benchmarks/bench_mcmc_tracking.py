@@ -312,10 +312,8 @@ def part_sbc_reference(args) -> dict:
 
 def uniformity(values, bins: int = 10) -> dict:
     """Histogram of values in [0, 1] over ``bins`` equal bins and its chi-square p-value against the uniform."""
-    from scipy.stats import chisquare
-
-    counts = np.histogram(values, bins=bins, range=(0, 1))[0]
-    return {"counts": counts.tolist(), "chi2_p": round(float(chisquare(counts).pvalue), 4)}
+    counts, p = pm.uniform_histogram(values, bins)
+    return {"counts": counts.tolist(), "chi2_p": round(p, 4)}
 
 
 def _reference_draw(setup, rng) -> dict:

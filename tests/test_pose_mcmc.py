@@ -741,3 +741,14 @@ def test_cli_history_option(tmp_path, capsys):
     assert main(["track", "--model", str(model), "--observations", str(obs), "--backend", "mcmc", "--history", "map",
                  "--lag", "2", "--out", str(out)]) == 2
     assert "lag must be" in capsys.readouterr().err
+
+
+def test_uniform_histogram_counts_and_rejects_a_skewed_sample():
+    rng = np.random.default_rng(0)
+    counts, p = pm.uniform_histogram(rng.uniform(size=2000))
+    assert counts.sum() == 2000 and len(counts) == 10 and p > 1e-3
+    counts, p = pm.uniform_histogram(rng.uniform(size=2000) ** 2)
+    assert counts[0] > counts[-1] and p < 1e-6
+    # Ranks 0..L over (0, L + 1): every bin holds L + 1 / bins of the ranks.
+    counts, p = pm.uniform_histogram(np.arange(100), 10, (0, 100))
+    assert np.all(counts == 10) and p == pytest.approx(1.0)

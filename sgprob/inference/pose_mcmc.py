@@ -88,6 +88,7 @@ __all__ = [
     "mixture_proposal",
     "sample_frame",
     "track",
+    "uniform_histogram",
 ]
 
 
@@ -1031,11 +1032,17 @@ class CalibrationResult:
 
     def rank_pvalues(self, bins: int = 10) -> np.ndarray:
         """(m,) chi-square p-values of the rank histograms against the uniform (``bins`` equal bins)."""
-        from scipy.stats import chisquare
+        return np.array([uniform_histogram(self.ranks[:, k], bins, (0, self.L + 1))[1]
+                         for k in range(self.ranks.shape[1])])
 
-        edges = np.linspace(0, self.L + 1, bins + 1)
-        counts = np.stack([np.histogram(self.ranks[:, k], bins=edges)[0] for k in range(self.ranks.shape[1])])
-        return np.array([chisquare(c).pvalue for c in counts])
+
+def uniform_histogram(values, bins: int = 10, value_range=(0.0, 1.0)) -> tuple[np.ndarray, float]:
+    """``(counts (bins,), p)``: the histogram of ``values`` over ``bins`` equal bins of ``value_range`` and the
+    chi-square p-value of those counts against the uniform (a rank or PIT histogram's test)."""
+    from scipy.stats import chisquare
+
+    counts = np.histogram(np.asarray(values, dtype=float), bins=bins, range=value_range)[0]
+    return counts, float(chisquare(counts).pvalue)
 
 
 def calibration_quantities(skeleton, layout, params: ParameterLayout, thetas, joints) -> tuple[list, np.ndarray]:
