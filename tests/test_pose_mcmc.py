@@ -25,6 +25,7 @@ from sgprob.logdensity import (
     Reparametrized,
     check_gradient,
     check_gradient_batch,
+    logp_and_grad_batch,
 )
 from sgprob.mocap import read_bvh
 from sgprob.mocap.keypoints import KeypointKinematics
@@ -129,6 +130,9 @@ def test_delta_density_jacobian_and_gradient(frame):
         np.testing.assert_allclose(closed.logp_batch(phis), generic.logp_batch(phis), rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(closed.logp_batch(phis[:1])[0], closed.logp(phis[0]), rtol=1e-12, atol=1e-9)
         assert check_gradient_batch(closed, phis) < 1e-9
+    # An empty batch gives empty values and gradients, not an error.
+    value, grad = logp_and_grad_batch(closed, phis[:0])
+    assert value.shape == (0,) and grad.shape == (0, len(phi)) and closed.logp_batch(phis[:0]).shape == (0,)
 
 
 @pytest.mark.parametrize("local_move", ["random_walk", "hamiltonian"])

@@ -25,6 +25,8 @@ class DeltaCoordinates:
         self.dim = params.size
         self._y = params.slices["y"]
         self._x = params.slices["x"]
+        self._D = self._y.stop - self._y.start
+        self._q = self._x.stop - self._x.start
 
     def theta_and_variance(self, phi) -> tuple[np.ndarray, np.ndarray]:
         """θ ``(…, dim)`` of φ and σ²(x) ``(…,)``, from ``prior.predict`` alone (no derivatives, which only
@@ -37,8 +39,8 @@ class DeltaCoordinates:
         """θ ``(…, dim)`` of φ given the prediction ``mean (…, D)``, ``var (…,)`` at its latent."""
         phi = np.asarray(phi, dtype=float)
         flat = phi.reshape(-1, self.dim)
-        theta = _theta_kernel(flat, np.asarray(mean, dtype=float).reshape(len(flat), -1),
-                              np.asarray(var, dtype=float).reshape(-1), self.prior.W, self._y.start)
+        theta = _theta_kernel(flat, np.asarray(mean, dtype=float).reshape(len(flat), self._D),
+                              np.asarray(var, dtype=float).reshape(len(flat)), self.prior.W, self._y.start)
         return theta.reshape(phi.shape)
 
     def to_theta(self, phi):
@@ -71,8 +73,8 @@ class DeltaCoordinates:
         B = len(rows)
         grad, extra = _pull_back_kernel(
             rows, np.asarray(g, dtype=float).reshape(B, self.dim), np.asarray(var, dtype=float).reshape(B),
-            np.asarray(dmean, dtype=float).reshape(B, -1, self._x.stop - self._x.start),
-            np.asarray(dvar, dtype=float).reshape(B, -1), self.prior.W, self._y.start, self._x.start,
+            np.asarray(dmean, dtype=float).reshape(B, self._D, self._q),
+            np.asarray(dvar, dtype=float).reshape(B, self._q), self.prior.W, self._y.start, self._x.start,
             float(weight), float(relief))
         return grad.reshape(phi.shape), extra.reshape(phi.shape[:-1])
 
@@ -80,9 +82,8 @@ class DeltaCoordinates:
         """``extra (…,)`` of :meth:`pull_back` alone, at φ ``(…, dim)`` with σ²(x) ``var (…,)``."""
         phi = np.asarray(phi, dtype=float)
         rows = phi.reshape(-1, self.dim)
-        out = _extra_kernel(rows, np.asarray(var, dtype=float).reshape(len(rows)), self._y.start,
-                            self._y.stop - self._y.start, self._x.start, self._x.stop - self._x.start,
-                            float(weight), float(relief))
+        out = _extra_kernel(rows, np.asarray(var, dtype=float).reshape(len(rows)), self._y.start, self._D,
+                            self._x.start, self._q, float(weight), float(relief))
         return out.reshape(phi.shape[:-1])
 
 
