@@ -182,6 +182,14 @@ def map_pass(bundle, obs, config: pm.McmcConfig, frames: int):
     return state.model, histories, estimates
 
 
+def frame_density(model, obs, history, theta_map, t: int, config: pm.McmcConfig):
+    """``(posterior, base, phi)``: frame t's posterior conditioned on ``history``, its density over φ = [G, δ, x]
+    (``pm.delta_density``, what the sampler samples) and the MAP point ``theta_map`` in φ."""
+    posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], history, config.variance_weight)
+    base = pm.delta_density(posterior, model.prior, model.params)
+    return posterior, base, base.to_u(theta_map)
+
+
 GRADIENT_FRAMES = {"golf": (10, 63), "walk": (30, 91)}
 
 
@@ -202,10 +210,7 @@ def part_gradient(args) -> dict:
         bundle, obs, _ = golf(80) if name == "golf" else walk(102)
         model, histories, estimates = map_pass(bundle, obs, config, max(frames) + 1)
         for t in frames:
-            posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], histories[t],
-                                                    config.variance_weight)
-            base = pm.delta_density(posterior, model.prior, model.params)
-            phi = base.to_u(estimates[t])
+            posterior, base, phi = frame_density(model, obs, histories[t], estimates[t], t, config)
             white = Reparametrized.affine(base, phi, pm.laplace(base, phi, config.hessian_step)[1])
             u = np.random.default_rng(t).standard_normal((config.n_walkers, white.dim))
             theta = base.to_theta(white.to_theta(u))

@@ -28,14 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprob.mocap import (
-    Motion,
-    PoseLayout,
-    read_amc,
-    read_asf,
-    read_bvh,
-    read_gpmat_mat,
-)
+from sgprob.mocap import Motion, PoseLayout, read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.models import PPCA, SGPLVM
 
 DATA = Path(os.environ.get("SGPROB_DATA_DIR", "/work/shared/data/cmu"))

@@ -40,14 +40,7 @@ import numpy as np
 
 from sgprob.camera import Camera
 from sgprob.inference import map as map_backend
-from sgprob.mocap import (
-    Motion,
-    PoseLayout,
-    read_amc,
-    read_asf,
-    read_bvh,
-    read_gpmat_mat,
-)
+from sgprob.mocap import Motion, PoseLayout, read_amc, read_asf, read_bvh, read_gpmat_mat
 from sgprob.observations import PAPER_KEYPOINTS, simulate
 from sgprob.results import evaluate
 from sgprob.tracking import backend_config

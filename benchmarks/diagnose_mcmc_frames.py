@@ -85,9 +85,7 @@ def laplace_check(model, obs, history, theta_map, t, config, h: float = 1e-5) ->
     ``−(∇logp(φ + h e_i) − ∇logp(φ − h e_i)) / 2h`` from the analytic gradient: the relative Frobenius error,
     the eigenvalue range, and how many eigenvalues lie within 2 % of 1 - a cluster inside which the
     eigenvectors, and so the whitened coordinates, are defined only up to a rotation."""
-    posterior = map_backend.frame_posterior(model, obs.uv[t], obs.confidence[t], history, config.variance_weight)
-    base = pm.delta_density(posterior, model.prior, model.params)
-    phi = base.to_u(theta_map)
+    _, base, phi = bench_mcmc_tracking.frame_density(model, obs, history, theta_map, t, config)
     precision = pm.laplace(base, phi, config.hessian_step)[0]
     steps = h * np.eye(len(phi))
     hessian = -(logp_and_grad_batch(base, phi + steps)[1] - logp_and_grad_batch(base, phi - steps)[1]) / (2 * h)
