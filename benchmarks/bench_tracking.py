@@ -113,6 +113,17 @@ def make_camera(motion: Motion, view, frames):
     return Camera.preset("face", positions, motion.skeleton, azimuth_deg=float(view))
 
 
+def same_image_bound(truth, camera: Camera, scale: float) -> np.ndarray:
+    """Per-frame MPJPE (mm) of a perfect track of a subject whose bones are ``scale`` times the model's, made
+    with the model's skeleton: the true joints shrunk by ``1/scale`` toward the camera centre. Every joint
+    stays on its ray, so this estimate has the true pose angles, the model's bone lengths and the same
+    pixels as the truth (the monocular scale-depth ambiguity); a tracker that follows the image and keeps
+    the model's skeleton can do no better without knowing the depth from elsewhere."""
+    centre = -camera.R.T @ np.asarray(camera.tvec, dtype=float)
+    shrunk = centre + (truth.joints3d - centre) / scale
+    return 1000.0 * np.linalg.norm(shrunk - truth.joints3d, axis=-1).mean(axis=1)
+
+
 def _timed_tracks(bundle, obs, use_prior: bool, configs, repeats: int):
     """Track ``obs`` with each of ``configs``, the configs alternating, ``repeats`` times -> the first result of
     each config (the rows' per-frame times are that run's) and its median wall time (s): alternating keeps a slow
@@ -176,6 +187,13 @@ def run(scenarios, kinds, config: map_backend.MapConfig, seed: int = 0, log=prin
                                                             / obs.uv.shape[0], 1),
                     "speedup": round(reference_wall[0] / wall, 3),
                 })
+            scale = motion.skeleton.length_unit / bundle.skeleton.length_unit
+            if not np.isclose(scale, 1.0):
+                bound = same_image_bound(truth, camera, scale)
+                row.update({"subject_scale": round(float(scale), 4),
+                            "same_image_bound_mm": round(float(bound.mean()), 1),
+                            "same_image_bound_frames_mm": [round(float(bound.min()), 1),
+                                                           round(float(bound.max()), 1)]})
             rows.append(row)
             log(json.dumps(row))
     return rows
