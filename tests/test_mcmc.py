@@ -162,6 +162,18 @@ def test_a_run_short_of_min_ess_at_max_steps_goes_on_until_it_has_it():
         mcmc.run(st, target, min_steps=10, max_steps=20, min_ess=-1)
 
 
+def test_a_run_whose_tau_exceeds_restart_tau_stops_at_that_check():
+    target = GaussianLogDensity(np.zeros(2), np.eye(2))
+    slow = emcee.moves.GaussianMove(0.02)     # τ of hundreds of steps
+    st = mcmc.init(target, np.zeros(2), scale=1.0, n_walkers=8, rng=1)
+    stopped = mcmc.run(st, target, min_steps=200, max_steps=5000, check_every=100, moves=slow, restart_tau=20.0)
+    assert stopped.restarted and not stopped.converged and stopped.n_steps == 200
+    whole = mcmc.run(st, target, min_steps=200, max_steps=5000, check_every=100, moves=slow)
+    assert not whole.restarted and whole.n_steps > 200
+    fast = mcmc.run(st, target, min_steps=200, max_steps=5000, check_every=100, restart_tau=20.0)
+    assert not fast.restarted and fast.converged
+
+
 class _SerialPool:
     map = staticmethod(lambda f, xs: list(map(f, xs)))
 

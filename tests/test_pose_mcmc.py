@@ -196,6 +196,24 @@ def test_sample_frame_recovers_a_target_wider_than_its_laplace_fit(metric_steps)
     assert (0.6 < spread < 1.5) if metric_steps else (1.8 < spread < 2.9), spread
 
 
+def test_sample_frame_rewarms_a_slow_run_and_keeps_the_target():
+    """A run whose τ at a check exceeds ``rewarm_tau`` restarts in coordinates its own draws whiten (here every
+    run does: the limit is below any τ); the steps it spent count against ``max_steps``, and the restarted run
+    still recovers the target."""
+    target = _StudentT()
+    config = pm.McmcConfig(rewarm_tau=0.5, rewarm_rounds=1, max_steps=3000)
+    fs = pm.sample_frame(target, target.mean + 0.3, config=config, rng=2)
+    assert fs.rewarmed == 1 and fs.converged and fs.n_steps <= 3000 - config.min_steps
+    se = np.sqrt(np.diag(target.cov) / fs.ess)
+    assert np.all(np.abs(fs.theta.mean(0) - target.mean) < 5 * se)
+    np.testing.assert_allclose(np.cov(fs.theta.T), target.cov, atol=0.15 * np.abs(target.cov).max())
+    plain = pm.sample_frame(target, target.mean + 0.3, config=replace(config, rewarm_rounds=0), rng=2)
+    assert plain.rewarmed == 0
+    # Without a warm-up metric (random-walk local moves) there is nothing to re-warm.
+    assert pm.sample_frame(target, target.mean + 0.3, rng=2, config=replace(
+        config, local_move="random_walk", max_steps=400)).rewarmed == 0
+
+
 def test_sample_frame_extends_a_run_short_of_min_ess():
     target = GaussianLogDensity(np.zeros(3), np.eye(3))
     config = pm.McmcConfig(n_walkers=8, min_steps=100, max_steps=100, check_every=50, min_ess=2000, ess_extension=3)
@@ -475,8 +493,9 @@ def test_latent_prior_moves_ratio_and_invariance():
     with pytest.raises(InputError, match="local_move"):
         pm.McmcConfig(local_move="leapfrog")
     for bad in ({"hmc_step_size": 0.0}, {"hmc_leapfrog": 0}, {"hmc_warmup": -1}, {"hmc_target_accept": 1.0},
-                {"hmc_metric_steps": -1}, {"hmc_metric_shrinkage": 0.0}, {"hmc_metric_shrinkage": 1.5}):
-        with pytest.raises(InputError, match="hmc_"):
+                {"hmc_metric_steps": -1}, {"hmc_metric_shrinkage": 0.0}, {"hmc_metric_shrinkage": 1.5}, {"rewarm_tau": 0.0},
+                {"rewarm_rounds": -1}):
+        with pytest.raises(InputError, match="hmc_|rewarm_"):
             pm.McmcConfig(local_move="hamiltonian", **bad)
 
 
@@ -675,6 +694,28 @@ def test_gaussian_history_track(bundle, observed):
     assert err < 150
     with pytest.raises(InputError):
         pm.McmcConfig(history="smoothed")
+
+
+@pytest.mark.parametrize("history", ["gaussian", "map"])
+def test_a_first_frame_without_keypoints_has_its_root_around_init(bundle, observed, history):
+    """Frame 0 with every keypoint missing: nothing but the root prior around ``init`` (``init_sigma_G``) places
+    the root, so its posterior is that Gaussian - before, the root's posterior was improper and the chain
+    wandered 10^7 m away (the Gaussian history then failed on a covariance that was not positive definite)."""
+    obs, truth = observed
+    confidence = obs.confidence.copy()
+    confidence[0] = 0.0
+    blind = replace(obs, confidence=confidence)
+    result = pm.track(bundle, blind, rng=1, config=replace(FAST, history=history))
+    assert list(result.extras["missing_frames"]) == [0]
+    root_init = np.asarray(blind.init.root_position)
+    sd = FAST.init_sigma_G[0]
+    np.testing.assert_allclose(result.root[0, :3], root_init, atol=0.25 * sd)
+    width = result.joints3d_q95[0, 0] - result.joints3d_q05[0, 0]
+    np.testing.assert_allclose(width, 2 * 1.645 * sd, rtol=0.25)
+    err = np.linalg.norm(result.joints3d[1:] - truth.joints3d[1:], axis=-1).mean() * 1000
+    assert err < 150, err
+    with pytest.raises(InputError):
+        pm.McmcConfig(init_sigma_G=(0.5, 0.0))
 
 
 def test_fixed_lag_smoothing_track(bundle, observed):

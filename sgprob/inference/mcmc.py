@@ -184,6 +184,8 @@ class SamplingResult:
     converged : whether the τ rule was met before ``max_steps`` (and the length rule holds for the
         reported ``tau`` as well).
     state : the final ensemble, to continue sampling.
+    restarted : whether the run stopped early at a check whose largest τ exceeded :func:`run`'s
+        ``restart_tau`` (the caller adapts and starts again; ``converged`` is then False).
     """
 
     chain: np.ndarray
@@ -199,6 +201,7 @@ class SamplingResult:
     thin: int
     converged: bool
     state: EnsembleState = field(repr=False)
+    restarted: bool = False
 
     @property
     def samples(self) -> np.ndarray:
@@ -501,6 +504,7 @@ def run(
     pool=None,
     min_ess: float = 0.0,
     max_extra_steps: int = 0,
+    restart_tau: float | None = None,
 ) -> SamplingResult:
     """Sample until the chain is ``tau_factor`` autocorrelation times long (see the module docstring).
 
@@ -525,6 +529,9 @@ def run(
         or bulk, below ``min_ess`` goes on until both reach ``min_ess`` (re-estimated after each extension,
         sized from the shortfall), at most to ``max_steps + max_extra_steps`` steps; ``converged`` stays what
         the τ rule said.
+    restart_tau : if given, the run stops at a check whose largest τ exceeds it, with ``restarted=True``:
+        for a caller that adapts its coordinates to the draws so far (a warm-up) and starts again, rather
+        than run ``tau_factor`` long autocorrelation times in coordinates that mix slowly.
     """
     min_steps, max_steps, check_every = int(min_steps), int(max_steps), int(check_every)
     if not (2 <= min_steps <= max_steps):
@@ -546,7 +553,7 @@ def run(
 
         bar = tqdm(total=max_steps, unit="step", desc="mcmc")
     old_tau = None
-    converged = False
+    converged = restarted = False
     start = state._emcee_state()
     try:
         # Chunks keep emcee's storage near the steps actually run (it preallocates a whole call's length; the
@@ -560,6 +567,9 @@ def run(
                 bar.update(chunk)
             tau = thinned_time(sampler.get_chain(), old_tau)
             finite = bool(np.all(np.isfinite(tau)))
+            if finite and restart_tau is not None and tau.max() > restart_tau:
+                restarted = True
+                break
             if finite and old_tau is not None:
                 # Stability is asked of the largest τ, the one that sets the length: with tens of
                 # dimensions, the largest of their noisy relative changes passes a 10 % test by chance only.
@@ -577,7 +587,7 @@ def run(
         # The loop always ends with a check at the last step: tau is the whole chain's estimate.
         burn, thin, tau_after, ess = _post_burn_in(sampler, tau)
         limit = max_steps + int(max_extra_steps)
-        while min_ess > 0 and sampler.iteration < limit:
+        while min_ess > 0 and not restarted and sampler.iteration < limit:
             draws = _diagnostic_draws(_retained(sampler, burn, thin))
             # (Fewer than 4 draws per walker have no bulk ESS: count it as none.)
             bulk = convergence.ess_bulk(draws) if draws.shape[1] >= 4 else np.zeros(draws.shape[-1])
@@ -618,6 +628,7 @@ def run(
         thin=thin,
         converged=converged,
         state=final,
+        restarted=restarted,
     )
 
 

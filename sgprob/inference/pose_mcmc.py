@@ -138,6 +138,14 @@ class McmcConfig:
         the independence move's mixture alike; the step size is then tuned again. Where the posterior is wider or
         off-centre from the Laplace fit (draws with covariance eigenvalues up to 10-25 in its whitening on CMU golf
         frames) this took τ from 14-24 to 2-5 steps (``docs/uncertainty.md``). 0: off.
+    rewarm_tau, rewarm_rounds: with that warm-up, a run whose largest τ exceeds ``rewarm_tau`` steps at a check
+        of the run-length rule stops, its draws re-whiten the coordinates as a longer warm-up would, and the run
+        starts again (at most ``rewarm_rounds`` times; the steps spent count against ``max_steps``, though a run
+        gets ``min_steps`` at least; and
+        ``FrameSamples.rewarmed`` counts the restarts). A 50-step warm-up can miss a direction in which the
+        posterior is far wider than the Laplace fit - on the demo's first frame, draws with a variance of 38 in
+        its coordinates, τ ≈ 120 steps and 5000 steps run - and then the whole run mixes slowly; τ ≤ 10 (the
+        50 τ rule met within 500 steps) leaves a run as it is (``docs/uncertainty.md``, "Re-warming a slow run").
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that ends with fewer than ``min_ess``
@@ -152,6 +160,10 @@ class McmcConfig:
     no_prior_pose_sd: with ``use_prior=False`` frame 0 has no dynamics and its posterior is improper in
         the directions the image does not see; a Gaussian on y around the training mean with this many
         training standard deviations (floored at 0.1 rad) makes it proper.
+    init_sigma_G: ``(m, rad)``: a frame 0 with no visible keypoint has neither image nor dynamics to place the
+        root, so its root gets a Gaussian prior around the observation file's ``init`` root pose (or the root the
+        tracker placed from the first frame that shows one) with these standard deviations, as the particle
+        filter's frame 0 has (``PFConfig.init_sigma_G``); without it that frame's posterior would be improper.
     """
 
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
@@ -174,6 +186,8 @@ class McmcConfig:
     hmc_target_accept: float = 0.9
     hmc_metric_steps: int = 50
     hmc_metric_shrinkage: float = 0.05
+    rewarm_tau: float = 10.0
+    rewarm_rounds: int = 1
     block_steps: int = 64
     min_steps: int = 100
     max_steps: int = 5000
@@ -187,8 +201,11 @@ class McmcConfig:
     n_store: int = 200
     n_summary: int = 2000
     no_prior_pose_sd: float = 3.0
+    init_sigma_G: tuple[float, float] = (0.5, 0.5)
 
     def __post_init__(self):
+        if not np.all(per_root_channel(self.init_sigma_G, "init_sigma_G") > 0):
+            raise InputError(f"init_sigma_G must be positive, got {self.init_sigma_G}")
         if int(self.n_walkers) < 2:
             raise InputError(f"n_walkers must be >= 2, got {self.n_walkers}")
         if int(self.proposal_components) < 1 or int(self.proposal_draws) < 1:
@@ -210,6 +227,8 @@ class McmcConfig:
             raise InputError("need hmc_step_size > 0, hmc_leapfrog >= 1, hmc_warmup >= 0 and hmc_target_accept in "
                              f"(0, 1); got {self.hmc_step_size}, {self.hmc_leapfrog}, {self.hmc_warmup}, "
                              f"{self.hmc_target_accept}")
+        if not self.rewarm_tau > 0 or int(self.rewarm_rounds) < 0:
+            raise InputError(f"need rewarm_tau > 0 and rewarm_rounds >= 0; got {self.rewarm_tau}, {self.rewarm_rounds}")
         if int(self.hmc_metric_steps) < 0 or not 0 < self.hmc_metric_shrinkage <= 1:
             raise InputError("need hmc_metric_steps >= 0 and hmc_metric_shrinkage in (0, 1]; got "
                              f"{self.hmc_metric_steps}, {self.hmc_metric_shrinkage}")
@@ -595,8 +614,9 @@ class FrameSamples:
     ess: (dim,) effective sample sizes (of the whitened coordinates); tau: (dim,) autocorrelation times
     in steps; rhat, ess_bulk, ess_tail: (dim,) the walkers compared with each other (``mcmc.SamplingResult``;
     on a chain too short for its τ, ``ess`` is optimistic and these are not); acceptance: mean acceptance
-    fraction; n_steps, converged: the run's length and whether the τ rule was met; runtime_s: wall time of
-    mode search + Laplace + sampling;
+    fraction; n_steps, converged: the run's length and whether the τ rule was met (the run after any re-warming:
+    warm-up steps are not counted); rewarmed: how many times a slow run restarted (``McmcConfig.rewarm_rounds``);
+    runtime_s: wall time of mode search + Laplace + warm-up + sampling;
     proposal_components: the t's of the independence proposal (:func:`mixture_proposal`); proposal_ess: the
     effective sample size ``1 / Σ w²`` of the normalised importance weights of its last round of draws (of
     ``McmcConfig.proposal_draws``): how well the proposal covers the posterior.
@@ -616,6 +636,7 @@ class FrameSamples:
     runtime_s: float
     proposal_components: int
     proposal_ess: float
+    rewarmed: int = 0
     result: mcmc.SamplingResult | None = field(default=None, repr=False)
 
 
@@ -762,21 +783,42 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
                 state = mcmc.tune_step_size(state, white, move, config.hmc_warmup, config.hmc_target_accept)
         return state, moves
 
-    state, moves = tuned_moves(state, white, components)
-    if config.hmc_metric_steps > 0 and any(isinstance(move, mcmc.HamiltonianMove) for move, _ in moves):
-        # Warm-up: the draws of a short run re-whiten the coordinates (the metric of the Hamiltonian move
-        # and the frame of the independence move's mixture); the run that follows uses them, fixed.
-        state, chain, _ = mcmc.step(state, white, int(config.hmc_metric_steps), moves=moves)
-        center, factor = mcmc.draw_metric(chain[chain.shape[0] // 2:], config.hmc_metric_shrinkage)
+    def rewhiten(state, white, scale, components, draws):
+        """Coordinates in which ``draws (..., n)`` (of the coordinates ``white``) are standard: their mean and
+        covariance (:func:`mcmc.draw_metric`) give the metric of the Hamiltonian move and the frame of the
+        independence move's mixture -> the ensemble, coordinates, scale, mixture and moves in them."""
+        center, factor = mcmc.draw_metric(draws, config.hmc_metric_shrinkage)
         scale = scale @ factor
         white = Reparametrized.affine(base, white.to_theta(center), scale)
         components = [(np.linalg.solve(factor, a - center), np.linalg.solve(factor, b), w) for a, b, w in components]
         state = mcmc.init_at(white, np.linalg.solve(factor, (state.coords - center).T).T, rng)
         state, moves = tuned_moves(state, white, components)
-    result = mcmc.run(state, white, min_steps=config.min_steps, max_steps=config.max_steps,
-                      tau_factor=config.tau_factor, check_every=config.check_every, tau_rtol=config.tau_rtol,
-                      moves=moves,
-                      min_ess=config.min_ess, max_extra_steps=int(config.ess_extension * config.max_steps))
+        return state, white, scale, components, moves
+
+    state, moves = tuned_moves(state, white, components)
+    metric = config.hmc_metric_steps > 0 and any(isinstance(move, mcmc.HamiltonianMove) for move, _ in moves)
+    if metric:
+        # Warm-up: the second half of a short run's draws re-whitens the coordinates; the run that follows
+        # uses them, fixed.
+        state, chain, _ = mcmc.step(state, white, int(config.hmc_metric_steps), moves=moves)
+        state, white, scale, components, moves = rewhiten(state, white, scale, components,
+                                                          chain[chain.shape[0] // 2:])
+    rewarmed = spent = 0
+    while True:
+        # A run whose τ at a check exceeds rewarm_tau mixes slowly in these coordinates - the warm-up's draws
+        # missed a wide direction of the posterior - so its own draws re-whiten them, as a longer warm-up, and
+        # the run starts again (at most rewarm_rounds times; the steps spent count against max_steps, though a
+        # run gets min_steps at least).
+        restart = config.rewarm_tau if metric and rewarmed < config.rewarm_rounds else None
+        result = mcmc.run(state, white, min_steps=config.min_steps + spent,
+                          max_steps=max(config.max_steps - spent, config.min_steps + spent), tau_factor=config.tau_factor,
+                          check_every=config.check_every, tau_rtol=config.tau_rtol, moves=moves, restart_tau=restart,
+                          min_ess=config.min_ess, max_extra_steps=int(config.ess_extension * config.max_steps))
+        if not result.restarted:
+            break
+        rewarmed += 1
+        spent += result.n_steps
+        state, white, scale, components, moves = rewhiten(result.state, white, scale, components, result.chain)
 
     def to_theta(phi):
         return base.to_theta(phi) if prior is not None else phi
@@ -787,6 +829,7 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
                         acceptance=float(np.mean(result.acceptance_fraction)), n_steps=result.n_steps,
                         converged=result.converged, runtime_s=time.perf_counter() - started,
                         proposal_components=len(components), proposal_ess=float(1.0 / np.sum(weights ** 2)),
+                        rewarmed=rewarmed,
                         result=result if keep_result else None)
 
 
@@ -948,6 +991,8 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
         frames = tqdm(frames, desc="map pass", unit="frame")
     jobs, map_times, missing = [], [], []
     box = () if model.prior is not None else (_no_prior_box(model, config),)
+    root_box = GaussianBlockPrior(model.params, "G", model.root_init, per_root_channel(config.init_sigma_G,
+                                                                                     "init_sigma_G"))
     with single_blas_thread():
         for t in frames:
             history = state.history
@@ -956,7 +1001,8 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
             map_times.append(est.runtime_s)
             if est.missing:
                 missing.append(t)
-            jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, box if not history else ()))
+            frame0 = box + ((root_box,) if est.missing else ()) if not history else ()
+            jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, frame0))
     if config.history == "gaussian":
         out = _sample_with_gaussian_history(model, jobs, config, np.random.default_rng(rng))
     else:
