@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -20,17 +21,33 @@ EXIT_INPUT_ERROR = 2
 OBSERVATION_FPS = 30.0  # the paper's video rate; simulate subsamples mocap down to it by default
 
 
-def _frame_range(text: str | None) -> tuple[int, int | None]:
-    """``"80:400"`` -> (80, 400); ``"80:"`` -> (80, None)."""
+# The spec's --frames are frame indices at the CMU capture rate, whatever the file's own rate.
+CAPTURE_FPS = 120.0
+
+
+def _frame_range(text: str | None, motion) -> tuple[int, int]:
+    """``--frames START:STOP`` (120 fps indices; ``"80:"`` runs to the end) -> the file's frames ``start:stop``.
+
+    On a file at another rate (GPmat's 30 fps sequences) the range keeps the same times: the file's frames whose
+    120 fps index lies in ``[START, STOP)``. A range outside the motion is an InputError, as it is for ``train``
+    (``simulate`` would otherwise slice it silently to the frames there are)."""
     if text is None:
-        return 0, None
+        return 0, motion.n_frames
     start, sep, stop = text.partition(":")
     try:
         if not sep:
             raise ValueError
-        return int(start or 0), (int(stop) if stop else None)
+        start, stop = int(start or 0), (int(stop) if stop else None)
     except ValueError:
         raise InputError(f"--frames must look like START:STOP, got {text!r}") from None
+    ratio = motion.fps / CAPTURE_FPS
+    first = math.ceil(start * ratio - 1e-9)
+    last = motion.n_frames if stop is None else math.ceil(stop * ratio - 1e-9)
+    if not 0 <= first < last <= motion.n_frames:
+        at = "" if ratio == 1 else f" (frames {first}:{last} of this {motion.fps:g} fps file)"
+        raise InputError(f"--frames {text} (120 fps indices){at} are outside the motion's "
+                         f"{motion.n_frames / ratio:g} frames at 120 fps")
+    return first, last
 
 
 def _add_motion_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +56,8 @@ def _add_motion_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--asf", type=Path, help="ASF skeleton (with --amc)")
     source.add_argument("--amc", type=Path, help="AMC motion (with --asf)")
     source.add_argument("--trial", help="CMU trial id found via SGPROB_DATA_DIR/cache/download, e.g. 35_01 or golf")
-    parser.add_argument("--frames", help="START:STOP frame range in the file's own frame indices")
+    parser.add_argument("--frames", help="START:STOP frame range, as frame indices at 120 fps (the CMU capture rate; "
+                                         "on a 30 fps file frame k is index 4k)")
 
 
 def _load_motion(args: argparse.Namespace):
@@ -66,7 +84,7 @@ def cmd_train(args: argparse.Namespace) -> str:
     from sgprob.training import train_prior
 
     motion = _load_motion(args)
-    start, stop = _frame_range(args.frames)
+    start, stop = _frame_range(args.frames, motion)
     bundle = train_prior(
         motion,
         start=start,
@@ -86,7 +104,7 @@ def cmd_simulate(args: argparse.Namespace) -> str:
     from sgprob.observations import PAPER_KEYPOINTS, simulate, write_observations
 
     motion = _load_motion(args)
-    start, stop = _frame_range(args.frames)
+    start, stop = _frame_range(args.frames, motion)
     if args.scale != 1.0:
         motion = motion.with_skeleton(motion.skeleton.scaled(args.scale))
     preset = PAPER_KEYPOINTS.get(args.keypoints.strip())
@@ -153,7 +171,19 @@ def cmd_track(args: argparse.Namespace) -> str:
         f"({result.prior} prior, {per_frame * 1e3:.1f} ms/frame) -> {args.out}; "
         + _image_fit_summary(result.extras["reprojection_rms_px"], float(result.extras["sigma_px"]))
         + (_mixing_summary(result.extras["rhat"], result.extras["ess_bulk"]) if "rhat" in result.extras else "")
+        + (_particle_summary(result.extras["ess"]) if result.backend == "pf" else "")
     )
+
+
+# A particle filter's weights below this many effective particles: its intervals come from a handful of
+# particles (from one, zero wide) and say little about the posterior's width.
+FEW_PARTICLES = 10
+
+
+def _particle_summary(ess: np.ndarray) -> str:
+    """The PF frames whose weights collapsed onto a few particles."""
+    return (f"; particles: ESS < {FEW_PARTICLES} on {int(np.sum(ess < FEW_PARTICLES))} of {len(ess)} frames "
+            f"(min {np.min(ess):.1f}; intervals there are narrow or zero wide)" if len(ess) else "")
 
 
 def _mixing_summary(rhat: np.ndarray, ess_bulk: np.ndarray) -> str:
@@ -177,10 +207,13 @@ def _image_fit_summary(rms_px: np.ndarray, sigma_px: float) -> str:
     return text
 
 
-def cmd_evaluate(args: argparse.Namespace) -> str:
+def cmd_evaluate(args: argparse.Namespace) -> None:
     from sgprob.results import evaluate, load_result
 
-    metrics = evaluate(load_result(args.truth, truth=True), load_result(args.result))
+    try:
+        metrics = evaluate(load_result(args.truth, truth=True), load_result(args.result))
+    except InputError as error:
+        raise InputError(f"{args.result} against the truth {args.truth}: {error}") from None
     text = json.dumps(metrics, indent=2)
     if args.out is not None:
         Path(args.out).write_text(text + "\n")
@@ -188,7 +221,8 @@ def cmd_evaluate(args: argparse.Namespace) -> str:
     summary = f"MPJPE {metrics['mpjpe_mm']:.1f} mm (root-relative {metrics['root_relative_mpjpe_mm']:.1f} mm)"
     if "coverage_90" in metrics:
         summary += f", 90% coverage {metrics['coverage_90']:.2f}"
-    return summary
+    # Standard output is the JSON alone, for programs that read it; the summary line goes with the messages.
+    print(summary, file=sys.stderr)
 
 
 def cmd_plot_latent(args: argparse.Namespace) -> str:
@@ -368,7 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        print(args.handler(args))
+        summary = args.handler(args)
+        if summary is not None:
+            print(summary)
     except SgprobError as error:
         _print_error(str(error))
         return EXIT_INPUT_ERROR

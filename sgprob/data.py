@@ -244,8 +244,8 @@ def find_trial(
         raise not_found("downloading is disabled")
     if known is None and not allow_unverified:
         raise not_found(
-            "the manifest has no checksum for it, so it is not downloaded (pass allow_unverified=True "
-            "to accept an unverified download)"
+            "the manifest has no checksum for it, so it is not downloaded (put the file in SGPROB_DATA_DIR, or "
+            "accept an unverified download with sgprob.data.load_trial(..., allow_unverified=True))"
         )
     base = (base_url or os.environ.get("SGPROB_CMU_URL") or CMU_BASE_URL).rstrip("/")
     url = f"{base}/subjects/{url_rel}"

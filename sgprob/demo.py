@@ -106,6 +106,7 @@ def run_demo(out: str | Path = "sgprob-demo", quick: bool = False, progress: boo
 
     window = observations.first_frames(settings.sampled_frames)
     window_truth = _first_frames(truth, settings.sampled_frames)
+    window_truth.save(out / "truth_sampled.npz")   # the frames the MCMC and PF results cover, for `sgprob evaluate`
     runs = [  # (prior, backend, observations, truth, backend settings)
         ("sgplvm", "map", observations, truth, None),
         ("pca", "map", observations, truth, None),
@@ -192,7 +193,9 @@ def _report_text(source: str, observations, settings: DemoSettings, metrics: dic
         "The strip shows the MCMC posterior (faint samples); the video the MAP track of every frame. Image fit: the",
         "median over frames of the keypoints' RMS residual from the point estimate, and the frames above twice what",
         "the 3 px noise gives at the true pose (8.5 px), where the model could not fit the image.",
-        "Video: [tracking.mp4](tracking.mp4). Metrics: [metrics.json](metrics.json).",
+        "Video: [tracking.mp4](tracking.mp4). Metrics: [metrics.json](metrics.json). Ground truth: truth.npz (every",
+        (f"frame, for the MAP results) and truth_sampled.npz (the first {settings.sampled_frames}, for the MCMC and PF "
+         "results), as `sgprob evaluate --truth` and `sgprob diagnose --truth` take them."),
         "",
     ]
     return "\n".join(lines)

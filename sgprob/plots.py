@@ -17,7 +17,7 @@ import numpy as np
 
 from sgprob.errors import InputError
 
-__all__ = ["LatentMap", "latent_map", "plot_latent", "plot_uncertainty", "result_arrays"]
+__all__ = ["LatentMap", "latent_map", "plot_latent", "plot_uncertainty", "result_arrays", "save_figure"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -131,6 +131,18 @@ def latent_map(prior: Any, grid: int = 200, margin: float = 0.15) -> LatentMap:
     return LatentMap(xs, ys, values, D, q)
 
 
+def save_figure(fig, out: str | os.PathLike, **kwargs) -> Path:
+    """Save ``fig`` at exactly ``out``: its extension names the format (none: PNG, the path kept as given); an
+    extension matplotlib cannot write is an InputError naming the formats it can."""
+    out = Path(out)
+    formats = fig.canvas.get_supported_filetypes()
+    ext = out.suffix.lower().lstrip(".")
+    if ext and ext not in formats:
+        raise InputError(f"{out}: cannot write a figure as '.{ext}' (use one of {', '.join(sorted(formats))})")
+    fig.savefig(out, format=ext or "png", **kwargs)
+    return out
+
+
 def plot_latent(prior: Any, ax: Any = None, grid: int = 200, out: str | os.PathLike | None = None, *,
                 margin: float = 0.15, title: str | None = None):
     """Draw the latent space of a pose prior as in Fig. 2 of Urtasun et al. (2005).
@@ -176,7 +188,7 @@ def plot_latent(prior: Any, ax: Any = None, grid: int = 200, out: str | os.PathL
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
     if out is not None:
-        fig.savefig(out, dpi=120, bbox_inches="tight")
+        save_figure(fig, out, dpi=120, bbox_inches="tight")
     return ax
 
 
@@ -264,5 +276,5 @@ def plot_uncertainty(result: Any, truth: Any = None, joints: Sequence[str | int]
     fig.suptitle(f"per-frame joint coordinates{': ' + backend if backend else ''}{note}", fontsize=10)
     fig.tight_layout()
     if out is not None:
-        fig.savefig(out, dpi=110)
+        save_figure(fig, out, dpi=110)
     return axes

@@ -12,8 +12,6 @@ table - what other programs write - has no such key. A ground-truth file (:func:
 
 from __future__ import annotations
 
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -22,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .errors import FormatError, InputError
+from .npz import read_npz
 
 __all__ = ["MISFIT_FACTOR", "RESULT_FORMAT", "TrackingResult", "evaluate", "expected_image_fit", "image_fit",
            "image_misfit", "load_result", "misfit_threshold"]
@@ -155,6 +154,9 @@ class TrackingResult:
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value
+        if self.latent is None:
+            # The spec's table has a latent for every result: a track without a prior has none, (T, 0).
+            arrays["latent"] = np.zeros((self.n_frames, 0))
         arrays.update(self.extras)
         path = Path(path)
         # Through a file object numpy does not append '.npz', so the caller's name is kept.
@@ -175,30 +177,9 @@ def load_result(path: str | PathLike, truth: bool = False) -> TrackingResult:
         return FormatError(message, path=path, field=name or None)
 
     try:
-        with open(path, "rb") as stream:
-            signature = stream.read(6)
-        # Anything else np.load would try to read as a pickle, and say so in a confusing message.
-        if not signature.startswith((b"PK\x03\x04", b"PK\x05\x06", b"\x93NUMPY")):
-            raise FormatError("not an NPZ archive (no zip signature at the start of the file)", path=path)
-        archive = np.load(path, allow_pickle=False)
-        if not isinstance(archive, np.lib.npyio.NpzFile):
-            raise FormatError("not an NPZ archive (a single .npy array)", path=path)
-        with archive:
-            data = {key: archive[key] for key in archive.files}
+        data = read_npz(path)
     except FileNotFoundError:
         raise FormatError("no such file", path=path) from None
-    except FormatError:
-        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, UnicodeDecodeError,
-            NotImplementedError, OverflowError, MemoryError, RuntimeError) as exc:
-        # np.load reports damage as any of these, depending on which byte was hit (zipfile raises
-        # RuntimeError when a damaged flag claims encryption).
-        raise FormatError(f"not a readable NPZ archive ({type(exc).__name__}: {exc})", path=path) from None
-
-    for key, value in data.items():
-        # NpzFile hands back raw bytes for members that are not .npy arrays.
-        if not isinstance(value, np.ndarray):
-            raise fail(key, "is not a numpy array member")
     fmt = data.get("format")
     if fmt is not None and (fmt.dtype.kind != "U" or fmt.ndim != 0 or str(fmt) != RESULT_FORMAT):
         raise fail("format", f"expected {RESULT_FORMAT!r}, got {fmt!r}")
@@ -216,6 +197,9 @@ def load_result(path: str | PathLike, truth: bool = False) -> TrackingResult:
         value = kwargs[name]
         if value.dtype.kind != "U" or value.ndim != 0:
             raise fail(name, f"expected a string, got {value.dtype} array of shape {value.shape}")
+    latent = kwargs.get("latent")
+    if isinstance(latent, np.ndarray) and latent.ndim == 2 and latent.shape[1] == 0:
+        del kwargs["latent"]          # written for a track without a prior (see TrackingResult.save)
     extras = {key: value for key, value in data.items() if key not in _CORE_KEYS}
     result = TrackingResult.__new__(TrackingResult)
     for name in TrackingResult.__dataclass_fields__:
@@ -244,7 +228,8 @@ def evaluate(truth: TrackingResult, result: TrackingResult) -> dict[str, Any]:
     truth_names = list(truth.joint_names)
     missing = [n for n in names if n not in truth_names]
     if missing:
-        raise InputError(f"the truth lacks joints of the result: {', '.join(missing)}")
+        listed = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise InputError(f"the truth lacks {len(missing)} of the result's {len(names)} joints: {listed}")
     if truth.n_frames != result.n_frames:
         raise InputError(f"truth has {truth.n_frames} frames, result has {result.n_frames}")
     idx = np.array([truth_names.index(n) for n in names])

@@ -202,6 +202,23 @@ def test_gpmat_default_step_gives_30fps(cases, capsys, tmp_path):
     assert len(doc["frames"]) == 102
 
 
+def test_frames_are_120fps_indices_on_a_30fps_file(cases, capsys, tmp_path):
+    """``--frames`` counts frames at 120 fps (the spec): on GPmat's 30 fps trial, 0:140 is the file's frames
+    0-34, the same 1.17 s as frames 0-139 of a 120 fps AMC file."""
+    case = cases["gpmat"]
+    model = tmp_path / "m.npz"
+    code, _, err = run(capsys, "train", *case.args, "--frames", "0:140", "--poses", "20", "--out", model)
+    assert code == 0, err
+    from sgprob.models import load_model
+
+    frames = load_model(model).meta["frames"]
+    assert frames.min() == 0 and frames.max() == 34 and len(frames) == 20
+    obs = tmp_path / "o.json"
+    code, _, err = run(capsys, "simulate", *case.args, "--frames", "8:40", "--keypoints", "head", "--out", obs)
+    assert code == 0, err
+    assert len(json.loads(obs.read_text())["frames"]) == 8          # file frames 2-9
+
+
 # The paper's keypoints (§5), spelled out here independently of sgprob.observations.PAPER_KEYPOINTS.
 @pytest.mark.parametrize(("name", "preset", "names"), [
     ("gpmat", "walk", ["ltibia", "rtibia", "lfemur", "rfemur", "thorax", "head", "lclavicle", "lhumerus", "lwrist"]),
@@ -323,4 +340,6 @@ def test_evaluate_truth_against_itself(cases, capsys, tmp_path):
     metrics = json.loads(out_json.read_text())
     assert metrics["mpjpe_mm"] == pytest.approx(0.0, abs=1e-9)
     assert metrics["root_relative_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9)
-    assert out.splitlines()[-1].startswith("MPJPE 0.0 mm")
+    # Standard output is the JSON alone (as --out writes it); the one-line summary goes to standard error.
+    assert json.loads(out) == metrics
+    assert err.splitlines()[-1].startswith("MPJPE 0.0 mm")

@@ -424,7 +424,7 @@ def test_evaluate_files_of_another_program(good, capsys, tmp_path):
     result = write(tmp_path, "their_result.npz", _npz_bytes(tmp_path, **shifted))
     code, out, err = run(capsys, "evaluate", "--truth", truth, "--result", result)
     assert code == 0, err
-    assert json.JSONDecoder().raw_decode(out)[0]["mpjpe_mm"] == pytest.approx(10.0)
+    assert json.loads(out)["mpjpe_mm"] == pytest.approx(10.0)
 
 
 def test_evaluate_result_of_another_skeleton(good, capsys):
@@ -489,6 +489,7 @@ def _argument_cases(files):
         "frames not integers": [*amc, "--frames", "a:b", "--keypoints", "head"],
         "frames select nothing": [*amc, "--frames", "10:5", "--keypoints", "head"],
         "frames beyond the motion": [*amc, "--frames", "500:600", "--keypoints", "head"],
+        "frames partly beyond the motion": [*amc, "--frames", "0:100000", "--keypoints", "head"],
         "bvh and asf": ["--bvh", files["bvh"], *amc, "--keypoints", "head"],
         "bvh and trial": ["--bvh", files["bvh"], "--trial", "35_01", "--keypoints", "head"],
         "no source": ["--keypoints", "head"],
@@ -510,7 +511,7 @@ def _argument_cases(files):
 
 
 ARGUMENT_CASE_NAMES = ["frames without colon", "frames not integers", "frames select nothing",
-                       "frames beyond the motion", "bvh and asf", "bvh and trial", "no source", "asf without amc",
+                       "frames beyond the motion", "frames partly beyond the motion", "bvh and asf", "bvh and trial", "no source", "asf without amc",
                        "unknown keypoint", "unknown bvh keypoint", "no keypoints", "duplicate keypoint",
                        "negative noise", "nan noise", "dropout above 1", "zero step", "zero scale",
                        "skeleton as trial", "malformed trial", "sequence on an AMC trial", "unknown GPmat sequence"]

@@ -7,7 +7,7 @@ import pytest
 from sgprob.cli import main
 
 REPORT_FILES = ["metrics.json", "latent.png", "tracking.mp4", "tracking.png", "uncertainty.png", "report.md",
-                "observations.json", "truth.npz", "model_sgplvm.npz", "model_pca.npz"]
+                "observations.json", "truth.npz", "truth_sampled.npz", "model_sgplvm.npz", "model_pca.npz"]
 RUNS = ["map_sgplvm", "map_pca", "mcmc_sgplvm", "pf_sgplvm"]
 
 
@@ -32,6 +32,12 @@ def test_demo_without_data_uses_the_shipped_swing(tmp_path, capsys, monkeypatch)
     mcmc = metrics["runs"]["mcmc_sgplvm"]
     assert 0 <= mcmc["unmixed_frames"] <= mcmc["frames_tracked"] and mcmc["ess_bulk_min"] > 0
     assert "Sampler of the mcmc_sgplvm run: R̂ > 1.1 on" in (tmp_path / "report" / "report.md").read_text()
+    # The sampled runs cover the first frames only; their truth file scores them as the report does.
+    capsys.readouterr()
+    report = tmp_path / "report"
+    assert main(["evaluate", "--truth", str(report / "truth_sampled.npz"),
+                 "--result", str(report / "result_mcmc_sgplvm.npz")]) == 0
+    assert json.loads(capsys.readouterr().out)["mpjpe_mm"] == pytest.approx(mcmc["mpjpe_mm"])
     # The learned prior beats the linear one on this swing as well.
     assert metrics["runs"]["map_sgplvm"]["mpjpe_mm"] < metrics["runs"]["map_pca"]["mpjpe_mm"]
     # Its own swing, seen with 3 px noise: the track fits the keypoints to about the noise on most frames.

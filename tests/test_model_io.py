@@ -105,6 +105,13 @@ def _write_modified(tmp_path, parts, change):
         ("layout", lambda d: [d.pop(k) for k in list(d) if k.startswith("layout/")]),
         ("layout/y_index", lambda d: d.pop("layout/y_index")),
         ("skeleton", lambda d: [d.pop(k) for k in list(d) if k.startswith("skeleton/")]),
+        ("meta/fps", lambda d: d.update({"meta/fps": np.float64(0.0)})),
+        ("meta/fps", lambda d: d.update({"meta/fps": np.float64(np.nan)})),
+        ("meta/fps", lambda d: d.update({"meta/fps": np.str_("30")})),
+        ("meta/frames", lambda d: d.update({"meta/frames": np.zeros(len(d["training_poses"]))})),
+        ("meta/training_root", lambda d: d.update({"meta/training_root": np.full((len(d["training_poses"]), 6),
+                                                                                 np.nan)})),
+        ("meta/training_root", lambda d: d.update({"meta/training_root": np.zeros((3, 6))})),
     ],
 )
 def test_invalid_fields_are_named(tmp_path, parts, field, change):
@@ -123,9 +130,20 @@ def test_corrupted_file(tmp_path, parts):
     path.write_bytes(raw[: len(raw) // 2])
     with pytest.raises(FormatError, match="npz"):
         load_model(path)
-    path.write_text("not a zip")
-    with pytest.raises(FormatError):
-        load_model(path)
+    # Not an archive at all (text, random bytes): said so, not numpy's advice to load a pickle unsafely.
+    for content in (b"not a zip", np.random.default_rng(0).bytes(5000)):
+        path.write_bytes(content)
+        with pytest.raises(FormatError, match="not an NPZ archive") as err:
+            load_model(path)
+        assert "pickle" not in str(err.value)
+
+
+def test_saved_at_exactly_the_path_given(tmp_path, parts):
+    skeleton, layout, Y = parts
+    path = tmp_path / "model.bin"
+    save_model(path, PPCA().fit(Y, latent_dim=2), skeleton, layout, Y)
+    assert path.exists() and not (tmp_path / "model.bin.npz").exists()
+    assert load_model(path).prior.kind == "pca"
 
 
 def test_missing_file(tmp_path):

@@ -101,6 +101,21 @@ def test_plot_latent_accepts_bundle_and_rejects_junk(small_sgplvm):
     plt.close("all")
 
 
+def test_figures_are_written_at_exactly_the_path_given(small_sgplvm, tmp_path):
+    """The extension names the format; none is PNG at the path as given; one matplotlib cannot write is an
+    InputError naming the path (``sgprob plot-latent`` prints it on one line)."""
+    model, _ = small_sgplvm
+    plot_latent(model, grid=10, out=tmp_path / "latent")
+    assert (tmp_path / "latent").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (tmp_path / "latent.png").exists()
+    plot_latent(model, grid=10, out=tmp_path / "latent.pdf")
+    assert (tmp_path / "latent.pdf").read_bytes()[:4] == b"%PDF"
+    with pytest.raises(InputError, match="latent.xyz"):
+        plot_latent(model, grid=10, out=tmp_path / "latent.xyz")
+    assert not (tmp_path / "latent.xyz").exists()
+    plt.close("all")
+
+
 def make_result(T=15, J=4, with_q=True, rng=0):
     rng = np.random.default_rng(rng)
     names = np.array(["root", "lfemur", "ltibia", "head"][:J])

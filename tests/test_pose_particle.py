@@ -329,6 +329,9 @@ def test_cli_track_pf_end_to_end(tmp_path, capsys):
     rms = r.extras["reprojection_rms_px"]
     assert rms.shape == (r.n_frames,) and float(r.extras["sigma_px"]) == 3.0
     assert 1.0 < np.median(rms) < 8.0 and "keypoints fitted to" in summary and "frames above 8.5 px" in summary
+    # And how many frames' weights collapsed onto a few particles (their intervals say little).
+    few = int(np.sum(r.extras["ess"] < 10))
+    assert f"particles: ESS < 10 on {few} of {r.n_frames} frames" in summary
     assert main(["evaluate", "--truth", str(truth), "--result", str(out)]) == 0
     assert "coverage_90" in capsys.readouterr().out
     moved = tmp_path / "moved.npz"

@@ -58,6 +58,9 @@ def test_optional_keys_may_be_absent(tmp_path):
                          backend="map", prior="none")
     back = load_result(res.save(tmp_path / "r.npz"))
     assert back.latent is None and back.joints3d_q05 is None and back.extras == {}
+    # The file still has the spec's latent key, with no columns (a track without a prior has no latent).
+    with np.load(tmp_path / "r.npz", allow_pickle=False) as raw:
+        assert raw["latent"].shape == (3, 0)
 
 
 def _save_raw(path, **arrays):

@@ -8,7 +8,6 @@ arrays. ``load_model`` validates every field and raises FormatError naming it.
 
 from __future__ import annotations
 
-import zipfile
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -16,6 +15,7 @@ import numpy as np
 from sgprob.errors import DataNotFoundError, FormatError, InputError
 from sgprob.models.pca import PPCA
 from sgprob.models.sgplvm import SGPLVM
+from sgprob.npz import read_npz
 
 FORMAT = "sgprob-model/1"
 PRIOR_KINDS = {"sgplvm": SGPLVM, "pca": PPCA}
@@ -56,18 +56,17 @@ def save_model(path, prior, skeleton, layout, training_poses, meta: dict | None 
         if arr.dtype.kind not in "biufU":
             raise InputError(f"meta[{k!r}] must be a number, string or numeric array")
         out[f"meta/{k}"] = arr
-    np.savez(path, **out)
+    # Through a file object numpy does not append '.npz', so the file is at exactly the path given.
+    with open(path, "wb") as stream:
+        np.savez(stream, **out)
 
 
 def load_model(path) -> PriorBundle:
     """Read and validate a model file written by :func:`save_model`."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        data = read_npz(path)
     except FileNotFoundError:
         raise DataNotFoundError(f"{path}: no such model file") from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise FormatError(f"not a readable .npz model file ({exc})", path=path) from None
 
     def fail(field, msg):
         raise FormatError(msg, path=path, field=field)
@@ -101,7 +100,26 @@ def load_model(path) -> PriorBundle:
     if names is not None and len(names) != prior.pose_dim:
         fail("layout", f"has {len(names)} pose dimensions, the prior {prior.pose_dim}")
     meta = {k: (v.item() if v.ndim == 0 else v) for k, v in group("meta").items()}
+    _check_meta(meta, len(poses), fail)
     return PriorBundle(prior, skeleton, layout, poses, meta)
+
+
+def _check_meta(meta: dict, n_poses: int, fail) -> None:
+    """The metadata the trackers use (``sgprob train`` writes them; a model made by hand may lack them)."""
+    if "fps" in meta:
+        fps = meta["fps"]
+        if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+            fail("meta/fps", f"must be a positive frame rate, got {fps!r}")
+    if "frames" in meta:
+        frames = np.asarray(meta["frames"])
+        if frames.shape != (n_poses,) or frames.dtype.kind not in "iuf" or not np.all(np.isfinite(frames)) \
+                or np.any(np.diff(frames) <= 0):
+            fail("meta/frames", f"must be {n_poses} increasing frame indices, one per training pose")
+    if "training_root" in meta:
+        root = np.asarray(meta["training_root"])
+        if root.shape != (n_poses, 6) or root.dtype.kind not in "iuf" or not np.all(np.isfinite(root)):
+            fail("meta/training_root", f"must be finite root channels of shape ({n_poses}, 6), got "
+                                       f"{root.dtype} {root.shape}")
 
 
 def _array(d, key, fail, ndim=None, shape=None, kind="f", prefix=""):
