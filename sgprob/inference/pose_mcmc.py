@@ -140,12 +140,12 @@ class McmcConfig:
         frames) this took τ from 14-24 to 2-5 steps (``docs/uncertainty.md``). 0: off.
     rewarm_tau, rewarm_rounds: with that warm-up, a run whose largest τ exceeds ``rewarm_tau`` steps at a check
         of the run-length rule stops, its draws re-whiten the coordinates as a longer warm-up would, and the run
-        starts again (at most ``rewarm_rounds`` times; the steps spent count against ``max_steps``, though a run
-        gets ``min_steps`` at least; and
-        ``FrameSamples.rewarmed`` counts the restarts). A 50-step warm-up can miss a direction in which the
-        posterior is far wider than the Laplace fit - on the demo's first frame, draws with a variance of 38 in
-        its coordinates, τ ≈ 120 steps and 5000 steps run - and then the whole run mixes slowly; τ ≤ 10 (the
-        50 τ rule met within 500 steps) leaves a run as it is (``docs/uncertainty.md``, "Re-warming a slow run").
+        starts again, at most ``rewarm_rounds`` times (``FrameSamples.rewarmed`` counts them). The steps spent count
+        against ``max_steps``, and the new run is at least ``min_steps`` longer than them. A 50-step warm-up can miss
+        a direction in which the posterior is far wider than the Laplace fit - on the demo's first frame, draws
+        with a variance of 38 in its coordinates, τ ≈ 120 steps and 5000 steps run - and then the whole run mixes
+        slowly; τ ≤ 10 at every check (the 50 τ rule met within 500 steps) leaves a run as it is
+        (``docs/uncertainty.md``, "re-warming a slow run").
     block_steps: steps of independence proposals drawn and evaluated in one batch.
     min_steps, max_steps, check_every, tau_factor, tau_rtol: run-length rule of :func:`mcmc.run`.
     min_ess, ess_extension: opt-in (``min_ess = 0``: off): a frame that ends with fewer than ``min_ess``
@@ -807,8 +807,8 @@ def sample_frame(posterior, theta_start, prior=None, params: ParameterLayout | N
     while True:
         # A run whose τ at a check exceeds rewarm_tau mixes slowly in these coordinates - the warm-up's draws
         # missed a wide direction of the posterior - so its own draws re-whiten them, as a longer warm-up, and
-        # the run starts again (at most rewarm_rounds times; the steps spent count against max_steps, though a
-        # run gets min_steps at least).
+        # the run starts again (at most rewarm_rounds times; the steps spent count against max_steps, and the new
+        # run is at least min_steps longer than them).
         restart = config.rewarm_tau if metric and rewarmed < config.rewarm_rounds else None
         result = mcmc.run(state, white, min_steps=config.min_steps + spent,
                           max_steps=max(config.max_steps - spent, config.min_steps + spent), tau_factor=config.tau_factor,
