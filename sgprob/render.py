@@ -338,7 +338,9 @@ def render_video(skeleton: Any, camera: Any, result_or_joints3d: Any, observatio
             img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         return img
 
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.parent.is_dir():
+        # As every verb's --out: the folder must exist (OpenCV would only say that it could not write).
+        raise InputError(f"{out}: no such directory {out.parent}")
     if ext in _IMAGE_EXT:
         panels = []
         for t in frames:

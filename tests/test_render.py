@@ -188,6 +188,9 @@ def test_bad_arguments(tmp_path):
         render_video(sk, cam, poses(2), out=tmp_path / "a.png", samples3d=np.zeros((2, 5, 4, 3)))
     with pytest.raises(InputError, match="frames"):
         render_video(sk, cam, poses(2), out=tmp_path / "a.png", frames=[5])
+    with pytest.raises(InputError, match="no such directory"):
+        render_video(sk, cam, poses(2), out=tmp_path / "absent" / "a.mp4")
+    assert not (tmp_path / "absent").exists()
     with pytest.raises(InputError, match="observations have"):
         render_video(sk, cam, poses(2), SimpleNamespace(uv=np.zeros((3, 1, 2)), fps=1.0), out=tmp_path / "a.png")
     with pytest.raises(InputError, match="joint_names"):
