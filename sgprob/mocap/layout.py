@@ -40,8 +40,10 @@ class PoseLayout:
         both = np.concatenate([g, y])
         if both.size and (both.min() < 0 or both.max() >= C or len(np.unique(both)) != both.size):
             raise InputError("g_index and y_index must be distinct channel indices in range")
-        if fixed.shape != (C,) or not np.all(np.isfinite(fixed)):
-            raise InputError(f"fixed_values must be finite with shape ({C},), got {fixed.shape}")
+        if fixed.shape != (C,):
+            raise InputError(f"fixed_values must have shape ({C},), got {fixed.shape}")
+        if not np.all(np.isfinite(fixed)):
+            raise InputError("fixed_values must be finite (NaN or inf found)")
         for a in (g, y, fixed):
             a.setflags(write=False)
         self.channel_names = names

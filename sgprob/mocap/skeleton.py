@@ -126,15 +126,19 @@ class Skeleton:
         if parents[0] != -1 or np.any(parents[1:] < 0) or np.any(parents[1:] >= np.arange(1, J)):
             raise InputError("parents must be topological: parents[0] == -1 and 0 <= parents[j] < j")
         offsets = np.asarray(offsets, dtype=float)
-        if offsets.shape != (J, 3) or not np.all(np.isfinite(offsets)):
-            raise InputError(f"offsets must be finite with shape ({J}, 3), got {offsets.shape}")
+        if offsets.shape != (J, 3):
+            raise InputError(f"offsets must have shape ({J}, 3), got {offsets.shape}")
+        if not np.all(np.isfinite(offsets)):
+            raise InputError("offsets must be finite (NaN or inf found)")
         own = np.asarray(offset_in_own_frame)
         if own.shape != (J,):
             raise InputError(f"offset_in_own_frame must have shape ({J},), got {own.shape}")
         own = own.astype(bool)
         pre = np.asarray(pre_rotation, dtype=float)
-        if pre.shape != (J, 3, 3) or not np.all(np.isfinite(pre)):
-            raise InputError(f"pre_rotation must be finite with shape ({J}, 3, 3), got {pre.shape}")
+        if pre.shape != (J, 3, 3):
+            raise InputError(f"pre_rotation must have shape ({J}, 3, 3), got {pre.shape}")
+        if not np.all(np.isfinite(pre)):
+            raise InputError("pre_rotation must be finite (NaN or inf found)")
         if not np.allclose(pre @ np.swapaxes(pre, 1, 2), np.eye(3), atol=1e-6) or not np.allclose(
             np.linalg.det(pre), 1.0, atol=1e-6
         ):
