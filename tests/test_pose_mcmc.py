@@ -697,21 +697,24 @@ def test_gaussian_history_track(bundle, observed):
 
 
 @pytest.mark.parametrize("history", ["gaussian", "map"])
-def test_a_first_frame_without_keypoints_has_its_root_around_init(bundle, observed, history):
-    """Frame 0 with every keypoint missing: nothing but the root prior around ``init`` (``init_sigma_G``) places
-    the root, so its posterior is that Gaussian - before, the root's posterior was improper and the chain
-    wandered 10^7 m away (the Gaussian history then failed on a covariance that was not positive definite)."""
+@pytest.mark.parametrize("visible", [0, 1])
+def test_a_first_frame_with_too_few_keypoints_has_its_root_around_init(bundle, observed, history, visible):
+    """Frame 0 with no or one keypoint: little but the root prior around ``init`` (``init_sigma_G``) places the
+    root - before, the root's posterior was improper or nearly so and the chain wandered 10^7 m (none visible;
+    the Gaussian history then failed on a covariance that was not positive definite) or kilometres (one
+    visible) away. With none visible the root's posterior is that Gaussian."""
     obs, truth = observed
     confidence = obs.confidence.copy()
-    confidence[0] = 0.0
+    confidence[0, visible:] = 0.0
     blind = replace(obs, confidence=confidence)
     result = pm.track(bundle, blind, rng=1, config=replace(FAST, history=history))
-    assert list(result.extras["missing_frames"]) == [0]
+    assert list(result.extras["missing_frames"]) == ([0] if visible == 0 else [])
     root_init = np.asarray(blind.init.root_position)
     sd = FAST.init_sigma_G[0]
-    np.testing.assert_allclose(result.root[0, :3], root_init, atol=0.25 * sd)
-    width = result.joints3d_q95[0, 0] - result.joints3d_q05[0, 0]
-    np.testing.assert_allclose(width, 2 * 1.645 * sd, rtol=0.25)
+    np.testing.assert_allclose(result.root[0, :3], root_init, atol=0.25 * sd if visible == 0 else 2 * sd)
+    if visible == 0:
+        width = result.joints3d_q95[0, 0] - result.joints3d_q05[0, 0]
+        np.testing.assert_allclose(width, 2 * 1.645 * sd, rtol=0.25)
     err = np.linalg.norm(result.joints3d[1:] - truth.joints3d[1:], axis=-1).mean() * 1000
     assert err < 150, err
     with pytest.raises(InputError):

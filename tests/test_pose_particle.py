@@ -96,8 +96,8 @@ def test_mixture_proposal_weights_are_correct_importance_weights(golf):
     guide[sl["x"]] += 0.1
     particles = np.broadcast_to(ancestor, (n, ancestor.size)).copy()
     prev = np.broadcast_to(previous, (n, ancestor.size)).copy()
-    dyn = pp._dynamics_proposal(model, 5, None, 0.0)[0](particles, prev, np.random.default_rng(2))
-    mixed, correction = pp._dynamics_proposal(model, 5, guide, 0.3)[0](particles, prev, np.random.default_rng(3))
+    dyn = pp._dynamics_proposal(model, False, None, 0.0)[0](particles, prev, np.random.default_rng(2))
+    mixed, correction = pp._dynamics_proposal(model, False, guide, 0.3)[0](particles, prev, np.random.default_rng(3))
     w = np.exp(correction)
     assert w.mean() == pytest.approx(1.0, abs=0.02)
     gx = np.r_[np.arange(6), np.arange(model.params.size)[sl["x"]]]
@@ -123,7 +123,7 @@ def test_log_transition_is_the_dynamics_density(golf, drift):
     particles = rng.standard_normal((n, dim)) * 0.1
     particles[:, sl["G"]] += model.root_init
     prev = particles + 0.01 * rng.standard_normal((n, dim))
-    propose, log_transition = pp._dynamics_proposal(model, 5, None, 0.0)
+    propose, log_transition = pp._dynamics_proposal(model, False, None, 0.0)
     new = propose(particles, prev, rng)
     ancestors = rng.permutation(n)
     mean = particles + model.damping * (particles - prev)
@@ -255,6 +255,26 @@ def test_missing_frames_are_propagated_and_flagged(golf):
     # No image: the uncertainty grows through the gap and shrinks again once keypoints return.
     assert width[6] > width[4] and width[8] < width[6]
     assert width[0] > width[2]
+
+
+@pytest.mark.parametrize("use_prior", [True, False])
+def test_blank_first_frames_start_the_filter_on_the_first_frame_with_keypoints(golf, use_prior):
+    """Frames 0 and 1 without keypoints report the frame-0 prior (flat weights: nothing to weigh them by, the
+    root around init); the MAP-guided start is on frames 2 and 3, so the filter tracks from there. Before, frame
+    2 was a bootstrap step from the broad prior cloud and the track stayed ~1 m off for the rest of the
+    sequence (external audit); without a prior, a blank frame 0 collapsed onto one particle."""
+    bundle, obs, truth = golf
+    blank = dataclasses.replace(obs, uv=obs.uv.copy(), confidence=obs.confidence.copy())
+    blank.uv[:2] = np.nan
+    blank.confidence[:2] = 0.0
+    r = pp.track(bundle, blank, use_prior=use_prior, rng=5, n_particles=300, config=config())
+    np.testing.assert_array_equal(r.extras["missing_frames"], [0, 1])
+    np.testing.assert_allclose(r.extras["ess"][:2], 300)
+    np.testing.assert_allclose(r.root[:2, :3], np.tile(blank.init.root_position, (2, 1)), atol=0.15)
+    err = np.linalg.norm(r.joints3d[2:] - truth.joints3d[2:], axis=-1).mean(axis=1) * 1000
+    reference = np.linalg.norm(pp.track(bundle, obs, use_prior=use_prior, rng=5, n_particles=300,
+                                        config=config()).joints3d[2:] - truth.joints3d[2:], axis=-1).mean() * 1000
+    assert err.mean() < max(2 * reference, 100.0), (err, reference)
 
 
 def test_more_particles_are_not_worse(golf):

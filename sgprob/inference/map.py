@@ -68,6 +68,10 @@ from sgprob.logdensity import ParameterLayout
 __all__ = ["FrameEstimate", "MapConfig", "MapModel", "MapState", "exemplar_drift", "gaussian_dynamics", "init",
            "laplace_state_moments", "root_from_image", "step", "track"]
 
+# Keypoints that place a rigid body in the camera (perspective-n-point needs 4): with fewer, the image alone
+# leaves the root free.
+ROOT_KEYPOINTS = 4
+
 
 @dataclass(frozen=True)
 class MapConfig:
@@ -291,7 +295,7 @@ def root_from_image(skeleton, layout, camera, keypoint_indices, train_y, uv, con
     every training pose from it. ``uv (T, K, 2)`` (NaN where missing), ``confidence (T, K)``.
     """
     visible = np.isfinite(uv).all(axis=-1) & (confidence > 0)
-    usable = np.flatnonzero(visible.sum(axis=1) >= 4)
+    usable = np.flatnonzero(visible.sum(axis=1) >= ROOT_KEYPOINTS)
     if usable.size == 0:
         raise InputError("the observations have no 'init' root pose, and no frame has the 4 visible keypoints "
                          "that placing the root from the image needs")
@@ -513,7 +517,7 @@ def _fit_roots(model: MapModel, likelihood: ReprojectionLikelihood, G0: np.ndarr
     """
     N = len(model.train_y)
     base = _pack(model, np.broadcast_to(G0, (N, 6)), model.train_y, model.train_x)
-    if likelihood.n_visible < 4:
+    if likelihood.n_visible < ROOT_KEYPOINTS:
         return base
     skeleton = model.skeleton
     start = tuple(reversed(skeleton.root_pose_from_channels(G0)))          # (rvec, position)

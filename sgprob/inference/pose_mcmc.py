@@ -160,10 +160,12 @@ class McmcConfig:
     no_prior_pose_sd: with ``use_prior=False`` frame 0 has no dynamics and its posterior is improper in
         the directions the image does not see; a Gaussian on y around the training mean with this many
         training standard deviations (floored at 0.1 rad) makes it proper.
-    init_sigma_G: ``(m, rad)``: a frame 0 with no visible keypoint has neither image nor dynamics to place the
-        root, so its root gets a Gaussian prior around the observation file's ``init`` root pose (or the root the
-        tracker placed from the first frame that shows one) with these standard deviations, as the particle
-        filter's frame 0 has (``PFConfig.init_sigma_G``); without it that frame's posterior would be improper.
+    init_sigma_G: ``(m, rad)``: a frame 0 with fewer than 4 visible keypoints (``map.ROOT_KEYPOINTS``, what
+        places a rigid body) has neither an image nor dynamics that place the root, so its root gets a Gaussian
+        prior around the observation file's ``init`` root pose (or the root the tracker placed from the first
+        frame that shows enough) with these standard deviations, as the particle filter's frame 0 has
+        (``PFConfig.init_sigma_G``); without it that frame's posterior is improper or nearly so (one keypoint:
+        roots kilometres away).
     """
 
     map_config: map_backend.MapConfig = field(default_factory=map_backend.MapConfig)
@@ -1001,7 +1003,8 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
             map_times.append(est.runtime_s)
             if est.missing:
                 missing.append(t)
-            frame0 = box + ((root_box,) if est.missing else ()) if not history else ()
+            visible = int(np.sum(np.isfinite(uv[t]).all(axis=1) & (conf[t] > 0)))
+            frame0 = box + ((root_box,) if visible < map_backend.ROOT_KEYPOINTS else ()) if not history else ()
             jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, frame0))
     if config.history == "gaussian":
         out = _sample_with_gaussian_history(model, jobs, config, np.random.default_rng(rng))

@@ -35,7 +35,9 @@ frame 0 draws ``(1 − init_broad_fraction)`` of the particles around the MAP po
 a broad distribution (``G_0``'s prior, ``δ ~ N(0, I)``, x from the kernel density of the training
 latents); frame 1 mixes the zero-velocity dynamics (sigmas × ``first_frame_sigma_scale``) with the
 MAP point at fraction ``first_frame_map_fraction``. A frame with no visible keypoint has only the
-prior potential: it is propagated by the dynamics (no MAP component) and flagged.
+prior potential: it is propagated by the dynamics (no MAP component) and flagged. "Frames 0 and 1" are the
+first two frames that show a keypoint: the filter starts on the first such frame, and blank frames before it
+report the frame-0 prior, drawn afresh (without a pose prior, y's is ``N(neutral_pose, neutral_sd²)``).
 
 Weights and resampling go through :mod:`sgprob.inference.particle` (ESS-triggered, filterpy's systematic
 resampler by default, seeded from ``rng`` without touching numpy's global RNG).
@@ -94,6 +96,10 @@ class PFConfig:
     first_frame_sigma_scale: the zero-velocity dynamics of frame 1 is this much looser.
     first_frame_map_fraction: fraction of frame-1 particles drawn around the MAP estimate.
     init_sigma_G: prior standard deviation of the frame-0 root around ``observations.init``, ``(m, rad)``.
+    no_prior_pose_sd: without a prior, frame 0's pose has a Gaussian prior around the mean training pose with
+        this many training standard deviations (floored at 0.1 rad), as ``McmcConfig.no_prior_pose_sd``: the image
+        alone leaves directions of y free (all of them on a frame without keypoints), where a flat prior would
+        make the weights favour the proposal's tails.
     init_broad_fraction: fraction of frame-0 particles drawn from the broad distribution.
     init_spread: frame-0 particles around the MAP point use ``init_spread`` × the dynamics sigmas.
     map_fraction: fraction α of the particles proposed around the MAP estimate for frames t ≥ 2 (0: off,
@@ -123,6 +129,7 @@ class PFConfig:
     first_frame_sigma_scale: float = 3.0
     first_frame_map_fraction: float = 0.5
     init_sigma_G: tuple[float, float] = (0.5, 0.5)
+    no_prior_pose_sd: float = 3.0
     init_broad_fraction: float = 0.2
     init_spread: float = 1.0
     map_fraction: float = 0.0
@@ -152,7 +159,8 @@ class PFConfig:
         if int(self.move_steps) < 0:
             raise InputError(f"move_steps must be >= 0, got {self.move_steps}")
         positive = [self.move_scale, self.sigma_delta, self.sigma_x_fraction, self.sigma_y_fraction, self.sigma_y_floor,
-                    self.first_frame_sigma_scale, self.init_spread, self.map_spread, *self.sigma_G, *self.init_sigma_G]
+                    self.first_frame_sigma_scale, self.init_spread, self.map_spread, self.no_prior_pose_sd,
+                    *self.sigma_G, *self.init_sigma_G]
         if not all(np.isfinite(v) and v > 0 for v in positive):
             raise InputError("the particle filter's noise levels and spreads must be positive")
 
@@ -163,7 +171,8 @@ class PFModel:
 
     ``params``: the layout of φ (the pose block holds δ with a prior, y without). ``sigma (dim,)``: the
     dynamics noise of every entry of φ; ``damping (dim,)``: κ per entry (0 for δ: a random walk).
-    ``neutral_pose (D,)``: the mean training pose (frame 0's broad pose without a prior and without a guide).
+    ``neutral_pose (D,)``, ``neutral_sd (D,)``: the mean training pose and, without a prior, the sd of frame 0's
+    pose prior around it (``PFConfig.no_prior_pose_sd``), which is also frame 0's broad pose without a guide.
     ``drift``, ``frame_time``: the MAP tracker's (:class:`~sgprob.densities.RootDrift`, toward which the damped
     root velocity decays, or None; seconds per frame).
     """
@@ -180,6 +189,7 @@ class PFModel:
     init_sigma: np.ndarray
     config: PFConfig
     neutral_pose: np.ndarray
+    neutral_sd: np.ndarray
     latent_kde: tuple = None
     joint_channels: tuple[np.ndarray, np.ndarray] = field(default=None)
     drift: object | None = None
@@ -194,6 +204,7 @@ class PFState:
     particles: particle.ParticleState
     map_state: map_backend.MapState | None
     t: int = 0
+    seen: int = 0       # frames with a visible keypoint so far
 
 
 @dataclass
@@ -245,7 +256,8 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
     sigma = np.r_[sG, s_pose, s_x]
     init_sigma = per_root_channel(config.init_sigma_G, "config.init_sigma_G")
     model = PFModel(mm.skeleton, mm.layout, mm.camera, mm.keypoint_indices, prior, params, sigma, kappa,
-                    mm.root_init, init_sigma, config, mm.train_y.mean(axis=0), drift=mm.drift,
+                    mm.root_init, init_sigma, config, mm.train_y.mean(axis=0),
+                    np.maximum(config.no_prior_pose_sd * mm.train_y.std(axis=0), 0.1), drift=mm.drift,
                     frame_time=mm.frame_time)
     model.joint_channels = _joint_channel_map(model)
     if prior is not None:
@@ -283,11 +295,14 @@ def to_theta(model: PFModel, phi: np.ndarray) -> np.ndarray:
     return DeltaCoordinates(model.prior, model.params).theta_and_variance(phi)[0]
 
 
-def _prior_potential(model: PFModel, phi: np.ndarray) -> np.ndarray:
+def _prior_potential(model: PFModel, phi: np.ndarray, first: bool = False) -> np.ndarray:
     """Log prior potential ``(N,)`` of particles: ``log N(δ; 0, I)`` plus ``log N(x; 0, I)`` (eq. 5,
     ``latent_prior='gaussian'``) or the log kernel density of the training latents (``'kde'``), up to
-    a constant (zeros without a prior)."""
+    a constant. Without a prior: zeros, except on frame 0 (``first``), whose pose has no dynamics and gets
+    ``log N(y; neutral_pose, neutral_sd²)``."""
     if model.prior is None:
+        if first:
+            return _log_normal(phi[:, model.params.slices["y"]], model.neutral_pose, model.neutral_sd)
         return np.zeros(len(phi))
     sl = model.params.slices
     value = -0.5 * np.sum(phi[:, sl["y"]] ** 2, axis=1)
@@ -340,9 +355,11 @@ def _first_proposal(model: PFModel, guide: np.ndarray | None):
     if model.prior is not None:
         kde_sample, kde_log_density = model.latent_kde
         pose_centre, pose_sd = np.zeros(D), np.ones(D)
+    elif guide is not None:
+        pose_centre, pose_sd = guide[sl["y"]], cfg.first_frame_sigma_scale * model.sigma[sl["y"]]
     else:
-        pose_centre = guide[sl["y"]] if guide is not None else model.neutral_pose
-        pose_sd = cfg.first_frame_sigma_scale * model.sigma[sl["y"]]
+        # Unguided (no keypoint visible), the broad pose is frame 0's pose prior itself: the weights are flat.
+        pose_centre, pose_sd = model.neutral_pose, model.neutral_sd
 
     def log_p0(phi):
         return _log_normal(phi[:, sl["G"]], model.root_init, model.init_sigma)
@@ -369,16 +386,17 @@ def _first_proposal(model: PFModel, guide: np.ndarray | None):
     return propose
 
 
-def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: float):
-    """Frames t ≥ 1: the (damped constant-velocity / random-walk) dynamics, mixed with N(guide, ·) on the
-    (G, x) block at fraction ``alpha``; the correction is ``log p_dyn,i(G, x) − log q_i(G, x)``.
+def _dynamics_proposal(model: PFModel, second: bool, guide: np.ndarray | None, alpha: float):
+    """Frames after the first: the (damped constant-velocity / random-walk) dynamics, mixed with N(guide, ·) on
+    the (G, x) block at fraction ``alpha``; the correction is ``log p_dyn,i(G, x) − log q_i(G, x)``. ``second``:
+    the frame after the first one the filter started on, whose dynamics are the looser zero-velocity ones.
 
     Returns ``(propose, log_transition)``; ``log_transition(φ (N, dim), ancestors (N,))`` is the log
     dynamics density of φ given the history of particle ``ancestors[i]`` of the last ``propose`` call
     (for the resample-move step)."""
     cfg = model.config
     sl = model.params.slices
-    scale = cfg.first_frame_sigma_scale if t == 1 else 1.0
+    scale = cfg.first_frame_sigma_scale if second else 1.0
     sigma = scale * model.sigma
     gx = np.r_[np.arange(model.params.size)[sl["G"]], np.arange(model.params.size)[sl.get("x", slice(0, 0))]]
     tau = cfg.map_spread * model.sigma[gx]
@@ -405,8 +423,8 @@ def _dynamics_proposal(model: PFModel, t: int, guide: np.ndarray | None, alpha: 
         return log_dynamics(phi[:, gx], mean) + _log_normal(phi[:, pose], mean[:, pose], sigma[pose])
 
     def propose(particles, previous, rng):
-        # Frame 1 has one predecessor only: zero velocity.
-        first = t == 1 or previous is None
+        # The second frame has one predecessor only: zero velocity.
+        first = second or previous is None
         prev2 = particles if first else previous
         mean = particles + model.damping * (particles - prev2)
         if model.drift is not None and not first:
@@ -452,20 +470,23 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
     missing = likelihood.n_visible == 0
     t = state.t
 
-    # The MAP tracker guides frames 0 and 1, and every frame when map_fraction > 0.
+    # The filter starts on the first frame that shows a keypoint (frame 0 unless it is blank): before it, a
+    # blank frame's answer is the frame-0 prior itself, drawn afresh, since nothing has been seen to propagate.
+    # The MAP tracker guides the first two frames that show keypoints, and every frame when map_fraction > 0.
     map_state, guide = state.map_state, None
-    alpha = cfg.first_frame_map_fraction if t == 1 else cfg.map_fraction
-    if map_state is not None and (t < 2 or cfg.map_fraction > 0):
+    starting = state.seen < 2
+    alpha = cfg.first_frame_map_fraction if state.seen == 1 else cfg.map_fraction
+    if map_state is not None and (starting or cfg.map_fraction > 0):
         map_state = map_backend.step(map_state, uv, confidence)
         if not missing:
             guide = _to_phi(model, map_state.estimate.theta)
-    elif t >= 2:
+    else:
         map_state = None     # not needed any more: free its history
     move = None
-    if t == 0:
+    if state.seen == 0:
         propose = _first_proposal(model, guide)
     else:
-        propose, log_transition = _dynamics_proposal(model, t, guide, alpha if guide is not None else 0.0)
+        propose, log_transition = _dynamics_proposal(model, state.seen == 1, guide, alpha if guide is not None else 0.0)
         if cfg.move_steps > 0:
             def move(particles, previous, ancestors, rng):
                 def log_target(phi):
@@ -478,7 +499,7 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
 
     def log_weight(phi):
         last["phi"], last["theta"] = phi, to_theta(model, phi)
-        return likelihood.logp_batch(last["theta"]) + _prior_potential(model, phi)
+        return likelihood.logp_batch(last["theta"]) + _prior_potential(model, phi, first=state.seen == 0)
 
     def summarize(phi):
         return last["theta"] if last.get("phi") is phi else to_theta(model, phi)
@@ -493,7 +514,8 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
         log_post += PosePrior(model.prior, model.params, 1.0).logp(theta_mean)
     frame = FrameSummary(joints_mean, q05, q95, theta_mean, float(log_post), summary.ess, summary.resampled,
                          summary.log_evidence, samples, missing, time.perf_counter() - started)
-    return replace(state, particles=new_particles, map_state=map_state, t=t + 1), frame
+    return replace(state, particles=new_particles, map_state=map_state, t=t + 1, seen=state.seen + (not missing)), \
+        frame
 
 
 def _joint_summary(model: PFModel, state: particle.ParticleState, resampled: bool, rng):
