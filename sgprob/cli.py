@@ -43,10 +43,12 @@ def _frame_range(text: str | None, motion) -> tuple[int, int]:
     ratio = motion.fps / CAPTURE_FPS
     first = math.ceil(start * ratio - 1e-9)
     last = motion.n_frames if stop is None else math.ceil(stop * ratio - 1e-9)
-    if not 0 <= first < last <= motion.n_frames:
-        at = "" if ratio == 1 else f" (frames {first}:{last} of this {motion.fps:g} fps file)"
+    at = "" if ratio == 1 else f" (frames {first}:{last} of this {motion.fps:g} fps file)"
+    if not (0 <= first and last <= motion.n_frames):
         raise InputError(f"--frames {text} (120 fps indices){at} are outside the motion's "
                          f"{motion.n_frames / ratio:g} frames at 120 fps")
+    if first >= last:
+        raise InputError(f"--frames {text} (120 fps indices){at} select no frame")
     return first, last
 
 
