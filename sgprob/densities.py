@@ -39,6 +39,7 @@ __all__ = [
     "SecondOrderDynamics",
     "dynamics_sigmas",
     "frame_layout",
+    "no_prior_pose_sd",
     "per_root_channel",
 ]
 
@@ -307,6 +308,14 @@ class ReprojectionLikelihood:
         if self.n_visible == 0:
             return np.zeros((0, 2))
         return self.uv - self.camera.project(self._kin.positions(self.channels(theta[None]))[0])
+
+
+def no_prior_pose_sd(train_y, factor: float) -> np.ndarray:
+    """``(D,)``: the sd of frame 0's pose prior around the mean training pose when a track has no learned prior
+    (``--no-prior``), ``factor`` training standard deviations floored at 0.1 rad. Frame 0 has no dynamics, and
+    without it the directions of y the image does not see (all of them on a frame without keypoints) would be
+    improper for the MCMC and particle-filter backends."""
+    return np.maximum(float(factor) * np.asarray(train_y, dtype=float).std(axis=0), 0.1)
 
 
 def per_root_channel(value, name: str) -> np.ndarray:

@@ -55,6 +55,7 @@ from sgprob.densities import (
     FramePosterior,
     PosePrior,
     ReprojectionLikelihood,
+    no_prior_pose_sd,
     per_root_channel,
 )
 from sgprob.errors import InputError
@@ -959,7 +960,7 @@ def _sample_with_gaussian_history(model: map_backend.MapModel, jobs: list, confi
 
 
 def _no_prior_box(model: map_backend.MapModel, config: McmcConfig) -> GaussianBlockPrior:
-    sd = np.maximum(config.no_prior_pose_sd * model.train_y.std(axis=0), 0.1)
+    sd = no_prior_pose_sd(model.train_y, config.no_prior_pose_sd)
     return GaussianBlockPrior(model.params, "y", model.train_y.mean(axis=0), sd)
 
 

@@ -62,6 +62,7 @@ from sgprob.densities import (
     PosePrior,
     ReprojectionLikelihood,
     frame_layout,
+    no_prior_pose_sd,
     per_root_channel,
 )
 from sgprob.errors import InputError
@@ -257,7 +258,7 @@ def init(bundle, observations, use_prior: bool = True, config: PFConfig | None =
     init_sigma = per_root_channel(config.init_sigma_G, "config.init_sigma_G")
     model = PFModel(mm.skeleton, mm.layout, mm.camera, mm.keypoint_indices, prior, params, sigma, kappa,
                     mm.root_init, init_sigma, config, mm.train_y.mean(axis=0),
-                    np.maximum(config.no_prior_pose_sd * mm.train_y.std(axis=0), 0.1), drift=mm.drift,
+                    no_prior_pose_sd(mm.train_y, config.no_prior_pose_sd), drift=mm.drift,
                     frame_time=mm.frame_time)
     model.joint_channels = _joint_channel_map(model)
     if prior is not None:
