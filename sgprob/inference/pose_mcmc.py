@@ -1004,7 +1004,7 @@ def track(bundle, observations, use_prior: bool = True, rng=None, progress: bool
             map_times.append(est.runtime_s)
             if est.missing:
                 missing.append(t)
-            visible = int(np.sum(np.isfinite(uv[t]).all(axis=1) & (conf[t] > 0)))
+            visible = int(np.sum(~observations.missing[t]))
             frame0 = box + ((root_box,) if visible < map_backend.ROOT_KEYPOINTS else ()) if not history else ()
             jobs.append(_FrameJob(model, uv[t], conf[t], history, est.theta, config, frame0))
     if config.history == "gaussian":

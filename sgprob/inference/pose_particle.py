@@ -475,8 +475,8 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
     # blank frame's answer is the frame-0 prior itself, drawn afresh, since nothing has been seen to propagate.
     # The MAP tracker guides the first two frames that show keypoints, and every frame when map_fraction > 0.
     map_state, guide = state.map_state, None
-    starting = state.seen < 2
-    alpha = cfg.first_frame_map_fraction if state.seen == 1 else cfg.map_fraction
+    starting, second = state.seen < 2, state.seen == 1
+    alpha = cfg.first_frame_map_fraction if second else cfg.map_fraction
     if map_state is not None and (starting or cfg.map_fraction > 0):
         map_state = map_backend.step(map_state, uv, confidence)
         if not missing:
@@ -487,7 +487,7 @@ def step(state: PFState, uv, confidence, rng=None) -> tuple[PFState, FrameSummar
     if state.seen == 0:
         propose = _first_proposal(model, guide)
     else:
-        propose, log_transition = _dynamics_proposal(model, state.seen == 1, guide, alpha if guide is not None else 0.0)
+        propose, log_transition = _dynamics_proposal(model, second, guide, alpha if guide is not None else 0.0)
         if cfg.move_steps > 0:
             def move(particles, previous, ancestors, rng):
                 def log_target(phi):
